@@ -1,0 +1,1 @@
+"""Tracker simulator: scenarios as pure generators and the kf-sim command."""

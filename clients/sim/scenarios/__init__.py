@@ -1,0 +1,1 @@
+"""Simulator scenarios: pure generators of raw positions and truth (numpy arrays)."""

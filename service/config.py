@@ -1,0 +1,165 @@
+"""The service's YAML configuration, as frozen pydantic models.
+
+Unknown keys are rejected and every value is checked before anything opens: a bad
+file gives one line per problem, ``PATH: field.path: what is wrong``, and the daemon
+exits with status 2. ``deploy/or.yaml`` documents every key with its unit and default.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from pathlib import Path
+from typing import Annotated, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from .transport import BusSettings
+
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Vector3 = tuple[float, float, float]
+PositiveVector3 = tuple[PositiveFloat, PositiveFloat, PositiveFloat]
+
+_KEY_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+class ConfigError(ValueError):
+    """The configuration file is missing, unreadable or invalid (message says where)."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class FilterConfig(_Section):
+    """The per-fiducial Kalman filter (``service/core``)."""
+
+    model: Literal["paper", "white_jerk"] = "paper"
+    q: PositiveFloat = 1e-6
+    q_jerk_mm2_s5: PositiveFloat = 1e4
+    r_mm2: PositiveVector3 = (0.0225, 0.0225, 0.0441)
+    p0_diag: PositiveVector3 = (1.0, 1.0, 1.0)
+
+
+class AlertConfig(_Section):
+    """When the service raises ``missing``, ``lost`` and ``stale``."""
+
+    missing_after_frames: int = Field(2, ge=1)
+    lost_after_frames: int = Field(40, ge=1)
+    stale_after_s: PositiveFloat = 0.1
+
+
+class ZenohConfig(_Section):
+    """How the service joins the bus and which key prefix it uses."""
+
+    mode: Literal["peer", "client"] = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = True
+    low_latency: bool = False
+    config_file: Path | None = None
+    prefix: str = "kf"
+
+    @field_validator("prefix")
+    @classmethod
+    def _plain_prefix(cls, value: str) -> str:
+        chunks = value.split("/")
+        if not all(_KEY_CHUNK.match(chunk) for chunk in chunks):
+            raise ValueError("must be key chunks of letters, digits, '_', '-', '.' joined by '/'")
+        return value
+
+    def bus_settings(self, base_dir: Path) -> BusSettings:
+        """The transport's settings; a relative ``config_file`` is relative to the YAML."""
+        config_file = self.config_file
+        if config_file is not None and not config_file.is_absolute():
+            config_file = base_dir / config_file
+        return BusSettings(
+            mode=self.mode,
+            listen=self.listen,
+            connect=self.connect,
+            multicast_scouting=self.multicast_scouting,
+            low_latency=self.low_latency,
+            config_file=config_file,
+        )
+
+
+class MetricsConfig(_Section):
+    """The Prometheus endpoint."""
+
+    port: int = Field(9464, ge=0, le=65535)
+    bind: str = "0.0.0.0"
+
+
+class ArrayConfig(_Section):
+    """A surgical array's geometry (used for pose, occlusion and reconstruction)."""
+
+    name: str
+    fiducials: dict[int, Vector3]
+    fre_max_mm: PositiveFloat = 0.5
+
+    @field_validator("fiducials")
+    @classmethod
+    def _at_least_three(cls, value: dict[int, Vector3]) -> dict[int, Vector3]:
+        if len(value) < 3:
+            raise ValueError("an array needs at least 3 fiducials for a rigid fit")
+        return value
+
+
+class ServiceConfig(_Section):
+    """The whole file."""
+
+    filter: FilterConfig = FilterConfig()
+    alerts: AlertConfig = AlertConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+    metrics: MetricsConfig = MetricsConfig()
+    arrays: tuple[ArrayConfig, ...] = ()
+
+    @field_validator("arrays")
+    @classmethod
+    def _unique_names(cls, value: tuple[ArrayConfig, ...]) -> tuple[ArrayConfig, ...]:
+        names = [array.name for array in value]
+        if len(names) != len(set(names)):
+            raise ValueError("array names must be unique")
+        return value
+
+
+class LoadedConfig(BaseModel):
+    """A validated configuration with where it came from."""
+
+    model_config = ConfigDict(frozen=True, arbitrary_types_allowed=True)
+
+    path: Path
+    digest: str
+    service: ServiceConfig
+
+
+def _field_path(loc: tuple[int | str, ...]) -> str:
+    return ".".join(str(part) for part in loc) or "(top level)"
+
+
+def load_config(path: Path) -> LoadedConfig:
+    """Read and validate ``path``.
+
+    Raises:
+        ConfigError: with one ``PATH: field.path: message`` line per problem.
+    """
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    try:
+        document = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if document is None:
+        document = {}
+    if not isinstance(document, dict):
+        raise ConfigError(f"{path}: (top level): must be a mapping of sections")
+    try:
+        service = ServiceConfig.model_validate(document)
+    except ValidationError as exc:
+        lines = [f"{path}: {_field_path(err['loc'])}: {err['msg']}" for err in exc.errors()]
+        raise ConfigError("\n".join(lines)) from exc
+    digest = hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+    return LoadedConfig(path=path, digest=digest, service=service)

@@ -1,0 +1,367 @@
+"""A bank of per-fiducial constant-acceleration Kalman filters (the paper's model).
+
+Shapes and units, everywhere in this module:
+
+* ``N`` fiducials, 3 axes (x, y, z), state ``[p, v, a]`` per axis in mm, mm/s, mm/s².
+* ``X`` has shape (N, 3, 3): fiducial × axis × state.
+* A covariance *group* holds the per-axis covariances of every fiducial that shares
+  the same history; ``Pg`` has shape (G, 3, 3, 3): group × axis × state × state.
+
+Why it is fast, and still exactly the paper's filter:
+
+1. With ``R`` diagonal, ``Q`` block-diagonal and ``P0`` diagonal, the paper's 9×9
+   filter never couples the axes: it is three independent 3-state filters, and the
+   measurement of one axis is a scalar, so ``S`` is a number and no matrix is inverted.
+2. ``P`` never depends on the measured values, only on ``dt``, ``Q``, ``R`` and on
+   which frames updated the filter. Fiducials initialised on the same frame and seen
+   on the same frames therefore carry the *same* covariance and gain: we compute it
+   once per group and apply it to all of them in one vectorised state update.
+   Groups split when a fiducial is missed or re-initialised, and merge back once
+   their covariances agree to ``MERGE_RTOL``, which keeps the group count small in
+   a long session.
+3. With a constant ``dt`` the covariance converges to its steady state. Once one
+   step changes it by less than ``MERGE_RTOL`` (relative), the gain is frozen and the
+   whole step, ``x_k = A x + K (z − H A x)`` for every fiducial and axis together with
+   the innovation, is a single (N, 15) × (15, 15) product, until ``dt`` changes, a
+   fiducial is missed or a filter restarts. At 200 fps that is almost every frame.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .noise import ProcessNoise, transition_block
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.intp]
+
+#: Relative agreement at which two covariance groups are treated as one. Far below
+#: anything the measurements can resolve; it only bounds the bookkeeping.
+MERGE_RTOL = 1e-13
+
+_UNINITIALISED = -1
+
+
+class StepResult(NamedTuple):
+    """What one step of the bank reports, per fiducial (row ``i`` is fiducial ``i``).
+
+    Rows of fiducials that have never been initialised are NaN throughout.
+
+    Attributes:
+        position_mm: filtered position ``H·x``, shape (N, 3).
+        velocity_mm_s: filtered velocity, shape (N, 3).
+        std_mm: sqrt of the diagonal of the position covariance, shape (N, 3).
+        innovation_mm: ``z − H·x⁻`` where a measurement was applied, else NaN, (N, 3).
+        innovation_var_mm2: ``S = H·P⁻·Hᵀ + R`` per axis where applied, else NaN, (N, 3).
+        nis: normalised innovation squared ``yᵀ S⁻¹ y`` (3 dof), NaN if not updated, (N,).
+        updated: the filter took this frame's measurement, shape (N,).
+        initialised: the filter was (re)started on this frame's measurement, shape (N,).
+    """
+
+    position_mm: FloatArray
+    velocity_mm_s: FloatArray
+    std_mm: FloatArray
+    innovation_mm: FloatArray
+    innovation_var_mm2: FloatArray
+    nis: FloatArray
+    updated: BoolArray
+    initialised: BoolArray
+
+
+class FilterBank:
+    """``N`` independent constant-acceleration filters stepped together.
+
+    Args:
+        n: number of fiducials.
+        noise: the process-noise model (``Q`` per axis).
+        r_mm2: measurement noise variance per axis, shape (3,), mm².
+        p0_diag: initial covariance diagonal per axis for ``[p, v, a]``, shape (3,),
+            in mm², (mm/s)², (mm/s²)². The paper uses ones.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        noise: ProcessNoise,
+        r_mm2: FloatArray | tuple[float, float, float],
+        p0_diag: FloatArray | tuple[float, float, float] = (1.0, 1.0, 1.0),
+    ) -> None:
+        if n < 0:
+            raise ValueError("n must be non-negative")
+        self.n = n
+        self.noise = noise
+        self.r_mm2 = np.asarray(r_mm2, dtype=np.float64).reshape(3)
+        self.p0 = np.diag(np.asarray(p0_diag, dtype=np.float64).reshape(3))
+        # One row per fiducial: [state (axis-major, 9) | this frame's z (3) | y (3)],
+        # so the steady step is one product whose result is the next buffer.
+        # z and y slots must be finite: NaN × 0 in the product would poison every row.
+        self._w = np.zeros((n, 15))
+        self._w[:, :9] = np.nan
+        self.group = np.full(n, _UNINITIALISED, dtype=np.intp)
+        self.pg = np.empty((0, 3, 3, 3))
+        self._dt_cached = math.nan
+        self._a = np.eye(3)
+        self._q = np.zeros((3, 3))
+        self._all_live = n == 0
+        self._steady: _SteadyGain | None = None
+
+    # -- public -------------------------------------------------------------------
+
+    def reset(self, rows: BoolArray | IntArray | slice) -> None:
+        """Forget the filters of ``rows``; they restart at their next measurement."""
+        self.x[rows] = np.nan
+        self.group[rows] = _UNINITIALISED
+        self._compact_groups()
+        self._after_regroup()
+
+    @property
+    def x(self) -> FloatArray:
+        """The filter states, shape (N, 3, 3): fiducial × axis × ``[p, v, a]`` (a view)."""
+        return self._w[:, :9].reshape(self.n, 3, 3)
+
+    @property
+    def initialised(self) -> BoolArray:
+        """Rows whose filter holds a state, shape (N,)."""
+        mask: BoolArray = self.group != _UNINITIALISED
+        return mask
+
+    def step(self, z_mm: FloatArray, dt_s: float) -> StepResult:
+        """Advance every filter by ``dt_s`` seconds and apply this frame's measurements.
+
+        Args:
+            z_mm: measured positions, shape (N, 3), mm. A row with any NaN means the
+                fiducial was not seen (or was gated out by the caller): its filter
+                predicts only. A row of an uninitialised filter starts it.
+            dt_s: time since the previous step, seconds, > 0.
+        """
+        if z_mm.shape != (self.n, 3):
+            raise ValueError(f"z_mm must have shape ({self.n}, 3), got {z_mm.shape}")
+        if not dt_s > 0.0:
+            raise ValueError("dt_s must be positive")
+        if dt_s != self._dt_cached:
+            self._a = transition_block(dt_s)
+            self._q = self.noise.q_block(dt_s)
+            self._dt_cached = dt_s
+            self._steady = None
+        if self._steady is not None:
+            steady = self._step_steady(z_mm, self._steady)
+            if steady is not None:
+                return steady
+        pg_before = self.pg
+        result = self._step_general(z_mm)
+        every_row_updated = self._all_live and bool(result.updated.all())
+        if every_row_updated and self.pg.shape[0] == 1 and pg_before.shape[0] == 1:
+            self._steady = _SteadyGain.if_converged(
+                pg_before[0], self.pg[0], self.r_mm2, self._a, self._q, self.n
+            )
+        return result
+
+    # -- the steady state: every filter updates with the same frozen gain -------------
+
+    def _step_steady(self, z_mm: FloatArray, gain: _SteadyGain) -> StepResult | None:
+        """The frozen-gain step, or None (nothing changed) if a fiducial was not seen."""
+        self._w[:, 9:12] = z_mm
+        # [x_k | 0 | y_k] = [x_{k-1} | z_k | ·] · G, where per axis
+        #   x_k = (I − K H) A x_{k-1} + K z_k   (= x⁻ + K (z − H x⁻), x⁻ = A x_{k-1})
+        #   y_k = z_k − H A x_{k-1}             (the innovation)
+        out = self._w @ gain.g
+        y = out[:, 12:]
+        # NIS = yᵀ S⁻¹ y  (S diagonal across axes)
+        nis = (y * y) @ gain.s_inv
+        # A NaN row of z (not seen) poisons this sum; the general step handles it.
+        if not math.isfinite(nis @ gain.ones_n):
+            return None
+        # The product is the next buffer; earlier results keep their own arrays.
+        self._w = out
+        return StepResult(
+            position_mm=out[:, 0:9:3],
+            velocity_mm_s=out[:, 1:9:3],
+            std_mm=gain.std_rows,
+            innovation_mm=y,
+            innovation_var_mm2=gain.s_rows,
+            nis=nis,
+            updated=gain.all_true,
+            initialised=gain.all_false,
+        )
+
+    # -- any other step: missing fiducials, restarts, a new dt ---------------------------
+
+    def _step_general(self, z_mm: FloatArray) -> StepResult:
+        n, a, q = self.n, self._a, self._q
+        # x⁻_k = A x_{k-1}   (per axis; uninitialised rows stay NaN)
+        self.x[...] = self.x @ a.T
+        # P⁻_k = A P_{k-1} Aᵀ + Q
+        pg_prior = a @ self.pg @ a.T + q
+
+        seen = ~np.isnan(z_mm).any(axis=1)
+        live = self.group != _UNINITIALISED
+        upd = seen & live
+        start = seen & ~live
+        # S = H P⁻ Hᵀ + R   (scalar per axis: H picks the position of each block)
+        s_g = pg_prior[:, :, 0, 0] + self.r_mm2
+        # K = P⁻ Hᵀ S⁻¹    (a 3-vector per axis)
+        k_g = pg_prior[:, :, :, 0] / s_g[:, :, None]
+        # P = (I − K H) P⁻  = P⁻ − K (H P⁻): a rank-one downdate, symmetric by construction
+        pg_post = pg_prior - k_g[:, :, :, None] * pg_prior[:, :, None, 0, :]
+
+        innovation = np.full((n, 3), np.nan)
+        s_rows = np.full((n, 3), np.nan)
+        if upd.any():
+            g = self.group[upd]
+            # y = z − H x⁻
+            y = z_mm[upd] - self.x[upd, :, 0]
+            # x = x⁻ + K y
+            self.x[upd] = self.x[upd] + k_g[g] * y[:, :, None]
+            innovation[upd] = y
+            s_rows[upd] = s_g[g]
+        # NIS = yᵀ S⁻¹ y  (S diagonal across axes)
+        nis = np.sum(innovation * innovation / s_rows, axis=1)
+
+        self._regroup(upd, live & ~seen, start, pg_post, pg_prior)
+        if start.any():
+            # x_0 = [z, 0, 0] per axis, P_0 = the configured diagonal
+            self.x[start] = 0.0
+            self.x[start, :, 0] = z_mm[start]
+
+        # var(p) is P[0, 0] of each axis block
+        live = self.group != _UNINITIALISED
+        std = np.full((n, 3), np.nan)
+        std[live] = np.sqrt(self.pg[self.group[live], :, 0, 0])
+        return StepResult(
+            position_mm=self.x[:, :, 0].copy(),
+            velocity_mm_s=self.x[:, :, 1].copy(),
+            std_mm=std,
+            innovation_mm=innovation,
+            innovation_var_mm2=s_rows,
+            nis=nis,
+            updated=upd,
+            initialised=start,
+        )
+
+    # -- covariance-group bookkeeping -------------------------------------------------
+
+    def _regroup(
+        self,
+        upd: BoolArray,
+        coast: BoolArray,
+        start: BoolArray,
+        pg_post: FloatArray,
+        pg_prior: FloatArray,
+    ) -> None:
+        """Give each row the covariance its own history implies.
+
+        Rows of one group that all updated (or all coasted) stay together; a group
+        whose rows did different things splits in two; started rows form a new group
+        holding ``P0``.
+        """
+        n_groups = pg_prior.shape[0]
+        if not coast.any() and not start.any():
+            self.pg = pg_post  # every live filter took its measurement: groups unchanged
+        else:
+            # Candidates: [0, G) updated copies, [G, 2G) coasted copies, 2G a fresh start.
+            p0_axes = np.broadcast_to(self.p0, (1, 3, 3, 3))
+            candidates = np.concatenate([pg_post, pg_prior, p0_axes])
+            key = np.full(self.n, _UNINITIALISED, dtype=np.intp)
+            key[upd] = self.group[upd]
+            key[coast] = self.group[coast] + n_groups
+            key[start] = 2 * n_groups
+            assigned = key >= 0
+            used, inverse = np.unique(key[assigned], return_inverse=True)
+            self.pg = candidates[used]
+            self.group = np.full(self.n, _UNINITIALISED, dtype=np.intp)
+            self.group[assigned] = inverse.reshape(-1)
+        self._merge_groups()
+        self._after_regroup()
+
+    def _merge_groups(self) -> None:
+        """Fold groups whose covariances have converged onto an earlier equal one."""
+        n_groups = self.pg.shape[0]
+        if n_groups < 2:
+            return
+        flat = self.pg.reshape(n_groups, -1)
+        scale = np.abs(flat).max(axis=1)
+        # Compare every group with every other; G is small (≤ N, usually 1–3).
+        diff = np.abs(flat[:, None, :] - flat[None, :, :]).max(axis=2)
+        close = diff <= MERGE_RTOL * scale[:, None]
+        first_equal = close.argmax(axis=1)  # the first group equal to each one
+        if (first_equal == np.arange(n_groups)).all():
+            return
+        live = self.group != _UNINITIALISED
+        self.group[live] = first_equal[self.group[live]]
+        self._compact_groups()
+
+    def _compact_groups(self) -> None:
+        """Drop groups no row refers to and renumber the rest from 0."""
+        live = self.group != _UNINITIALISED
+        used, inverse = np.unique(self.group[live], return_inverse=True)
+        if used.shape[0] == self.pg.shape[0]:
+            return
+        self.pg = self.pg[used]
+        self.group[live] = inverse.reshape(-1)
+
+    def _after_regroup(self) -> None:
+        self._all_live = bool((self.group != _UNINITIALISED).all())
+        if not self._all_live or self.pg.shape[0] != 1:
+            self._steady = None
+
+
+class _SteadyGain(NamedTuple):
+    """The frozen gain of a converged single-group bank, laid out for one product.
+
+    ``g`` is (15, 15); the ``*_rows`` arrays are read-only (N, 3) views handed out as
+    results, built once here rather than on every frame.
+    """
+
+    g: FloatArray
+    s_inv: FloatArray
+    std_rows: FloatArray
+    s_rows: FloatArray
+    all_true: BoolArray
+    all_false: BoolArray
+    ones_n: FloatArray
+
+    @staticmethod
+    def if_converged(
+        p_before: FloatArray,
+        p_after: FloatArray,
+        r_mm2: FloatArray,
+        a: FloatArray,
+        q: FloatArray,
+        n: int,
+    ) -> _SteadyGain | None:
+        """The gain of every later step, if the last one moved ``P`` by < ``MERGE_RTOL``.
+
+        ``p_before`` and ``p_after`` are one group's per-axis posteriors, (3, 3, 3).
+        """
+        if np.abs(p_after - p_before).max() > MERGE_RTOL * np.abs(p_after).max():
+            return None
+        # P⁻ = A P Aᵀ + Q
+        p_prior = a @ p_after @ a.T + q
+        # S = H P⁻ Hᵀ + R
+        s = p_prior[:, 0, 0] + r_mm2
+        # K = P⁻ Hᵀ S⁻¹
+        k = p_prior[:, :, 0] / s[:, None]
+        g = np.zeros((15, 15))
+        for axis in range(3):
+            block = slice(3 * axis, 3 * axis + 3)
+            # (I − K H) A, transposed because the state is a row vector here
+            m = (np.eye(3) - np.outer(k[axis], [1.0, 0.0, 0.0])) @ a
+            g[block, block] = m.T
+            g[9 + axis, block] = k[axis]
+            # y = z − H A x
+            g[block, 12 + axis] = -a[0]
+            g[9 + axis, 12 + axis] = 1.0
+        return _SteadyGain(
+            g=g,
+            s_inv=1.0 / s,
+            std_rows=np.broadcast_to(np.sqrt(p_after[:, 0, 0]), (n, 3)),
+            s_rows=np.broadcast_to(s, (n, 3)),
+            all_true=np.broadcast_to(True, (n,)),
+            all_false=np.broadcast_to(False, (n,)),
+            ones_n=np.ones(n),
+        )

@@ -1,0 +1,193 @@
+"""The wire contract: message types, their codecs and the key expressions.
+
+Everything a tracker host, a navigation UI or a client needs to speak to kf-service
+is here and in ``docs/protocol.md`` (the two are kept equal by a test). Messages are
+JSON, encoded and decoded by msgspec codecs built once at import. Unknown fields are
+ignored on decode and every field added after version 1 carries a default, so older
+and newer peers keep understanding each other.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import msgspec
+
+#: The payload version this module writes and the only one it accepts.
+PROTOCOL_VERSION = 1
+ENCODING = "application/json"
+DEFAULT_PREFIX = "kf"
+
+Status = Literal["init", "tracking", "coasting", "rejected", "reconstructed", "lost"]
+Severity = Literal["info", "warning", "critical"]
+AlertKind = Literal["missing", "lost", "stale", "occluded", "geometry"]
+STREAMS = ("raw", "truth", "filtered", "alerts")
+
+
+class RawFiducial(msgspec.Struct, frozen=True):
+    """One fiducial of a raw frame: ``xyz`` in mm (tracker frame), or None if not seen."""
+
+    id: int
+    xyz: tuple[float, float, float] | None = None
+
+
+class RawFrame(msgspec.Struct, frozen=True):
+    """One camera frame of one array, from the tracker host (also the shape of truth).
+
+    ``seq`` counts frames of this array (+1 per frame); ``t_ns`` is the capture time in
+    ns since the Unix epoch on the tracker's clock.
+    """
+
+    seq: int
+    t_ns: int
+    fiducials: list[RawFiducial]
+    v: int = PROTOCOL_VERSION
+
+
+class FilteredFiducial(msgspec.Struct, frozen=True):
+    """One filtered fiducial: position (mm), velocity (mm/s), 1-σ per axis (mm)."""
+
+    id: int
+    xyz: tuple[float, float, float] | None
+    vel: tuple[float, float, float] | None
+    std: tuple[float, float, float] | None
+    status: Status
+    nis: float | None = None
+
+
+class Pose(msgspec.Struct, frozen=True):
+    """The array's rigid pose: ``p_tracker = R · p_array + t``.
+
+    ``R`` is row-major (9 numbers), ``t`` in mm, ``fre_mm`` the RMS fit residual of the
+    fiducials used.
+    """
+
+    R: tuple[float, float, float, float, float, float, float, float, float]
+    t: tuple[float, float, float]
+    fre_mm: float
+    fiducials_used: list[int]
+
+
+class FilteredFrame(msgspec.Struct, frozen=True):
+    """The service's answer to one accepted RawFrame (same ``seq`` and ``t_ns``)."""
+
+    seq: int
+    t_ns: int
+    t_pub_ns: int
+    fiducials: list[FilteredFiducial]
+    pose: Pose | None = None
+    v: int = PROTOCOL_VERSION
+
+
+class Alert(msgspec.Struct, frozen=True):
+    """An edge-triggered alert: one message when raised (``active``), one when cleared."""
+
+    seq: int
+    t_ns: int
+    kind: AlertKind
+    active: bool
+    fiducial: int | None = None
+    severity: Severity = "warning"
+    value: float | None = None
+    message: str = ""
+    v: int = PROTOCOL_VERSION
+
+
+class FiducialState(msgspec.Struct, frozen=True):
+    """One fiducial's status in the service's state reply."""
+
+    id: int
+    status: Status
+
+
+class ArrayState(msgspec.Struct, frozen=True):
+    """One tracked (tracker, array) in the service's state reply."""
+
+    tracker: str
+    array: str
+    last_seq: int
+    last_t_ns: int
+    fiducials: list[FiducialState]
+
+
+class ActiveAlert(msgspec.Struct, frozen=True):
+    """An alert that is raised now, with where it was published."""
+
+    tracker: str
+    array: str
+    alert: Alert
+
+
+class ServiceState(msgspec.Struct, frozen=True):
+    """The reply of ``{prefix}/service/{instance}/state``."""
+
+    version: str
+    instance: str
+    uptime_s: float
+    config_digest: str
+    arrays: list[ArrayState]
+    active_alerts: list[ActiveAlert]
+    v: int = PROTOCOL_VERSION
+
+
+# -- codecs, built once ------------------------------------------------------------------
+
+ENCODER = msgspec.json.Encoder()
+RAW_DECODER = msgspec.json.Decoder(RawFrame)
+FILTERED_DECODER = msgspec.json.Decoder(FilteredFrame)
+ALERT_DECODER = msgspec.json.Decoder(Alert)
+STATE_DECODER = msgspec.json.Decoder(ServiceState)
+
+
+def encode(message: msgspec.Struct) -> bytes:
+    """JSON bytes of any contract message."""
+    return ENCODER.encode(message)
+
+
+# -- key expressions -----------------------------------------------------------------------
+
+
+class KeyExpressionError(ValueError):
+    """A key expression that does not have the contract's shape."""
+
+
+def stream_key(prefix: str, stream: str, tracker: str, array: str) -> str:
+    """``{prefix}/{stream}/{tracker}/{array}`` for stream in raw, truth, filtered, alerts."""
+    return f"{prefix}/{stream}/{tracker}/{array}"
+
+
+def fiducial_alert_key(prefix: str, tracker: str, array: str, fiducial: int) -> str:
+    """``{prefix}/alerts/{tracker}/{array}/{fiducial}``."""
+    return f"{prefix}/alerts/{tracker}/{array}/{fiducial}"
+
+
+def alert_key(prefix: str, tracker: str, array: str, fiducial: int | None) -> str:
+    """The key an alert is published on: per fiducial, or array-level when None."""
+    if fiducial is None:
+        return stream_key(prefix, "alerts", tracker, array)
+    return fiducial_alert_key(prefix, tracker, array, fiducial)
+
+
+def liveliness_key(prefix: str, instance: str) -> str:
+    """``{prefix}/service/{instance}``: the service's liveliness token."""
+    return f"{prefix}/service/{instance}"
+
+
+def state_key(prefix: str, instance: str) -> str:
+    """``{prefix}/service/{instance}/state``: the queryable answering ServiceState."""
+    return f"{prefix}/service/{instance}/state"
+
+
+def parse_stream_key(prefix: str, stream: str, key: str) -> tuple[str, str]:
+    """``(tracker, array)`` of ``{prefix}/{stream}/{tracker}/{array}``.
+
+    Raises:
+        KeyExpressionError: the key has another depth or does not start with prefix/stream.
+    """
+    head = f"{prefix}/{stream}/"
+    if not key.startswith(head):
+        raise KeyExpressionError(f"key {key!r} is not under {head}")
+    parts = key[len(head) :].split("/")
+    if len(parts) != 2 or not all(parts):
+        raise KeyExpressionError(f"key {key!r} must be {head}{{tracker}}/{{array}}")
+    return parts[0], parts[1]
