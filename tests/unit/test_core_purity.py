@@ -15,7 +15,8 @@ ALLOWED = {"__future__", "dataclasses", "math", "typing", "collections", "enum",
 def test_core_loads_no_service_library() -> None:
     code = (
         "import sys, pkgutil, importlib, kf_service.core as c;"
-        "[importlib.import_module('kf_service.core.' + m.name) for m in pkgutil.iter_modules(c.__path__)];"
+        "[importlib.import_module('kf_service.core.' + m.name)"
+        " for m in pkgutil.iter_modules(c.__path__)];"
         "bad = {'zenoh', 'prometheus_client', 'pydantic', 'msgspec', 'yaml', 'logging', 'sqlite3'};"
         "print(sorted(bad & set(sys.modules)))"
     )
