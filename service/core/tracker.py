@@ -8,7 +8,7 @@ those and calls ``reset`` when it declares a fiducial lost.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
@@ -42,6 +42,10 @@ class TrackResult:
         std_mm: 1-σ of the position per axis, (N, 3).
         nis: normalised innovation squared where a measurement was used, else NaN, (N,).
         status: ``FiducialStatus`` codes, (N,).
+        occluded: the fiducial is judged covered (shifted), with hysteresis, (N,).
+        occlusion_shift_mm: estimated size of that shift, mm, NaN where not occluded, (N,).
+        pose: the array's rigid pose, or None without geometry or < 3 trusted fiducials.
+        geometry_alarm: the fit residual has stayed above the array's ``fre_max_mm``.
     """
 
     position_mm: FloatArray
@@ -49,6 +53,27 @@ class TrackResult:
     std_mm: FloatArray
     nis: FloatArray
     status: NDArray[np.int8]
+    occluded: BoolArray | None = None
+    occlusion_shift_mm: FloatArray | None = None
+    pose: PoseEstimate | None = None
+    geometry_alarm: bool = False
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """``p_tracker = rotation · p_array + translation_mm`` fitted to trusted fiducials.
+
+    Attributes:
+        rotation: proper rotation matrix, (3, 3).
+        translation_mm: (3,), mm.
+        fre_mm: RMS residual of the fiducials used, mm.
+        used: which fiducials entered the fit, (N,).
+    """
+
+    rotation: FloatArray
+    translation_mm: FloatArray
+    fre_mm: float
+    used: BoolArray = field(repr=False)
 
 
 class ArrayTracker:
