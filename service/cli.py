@@ -1,14 +1,133 @@
-"""The ``kf-service`` command (not yet built)."""
+"""``kf-service``: argument parsing, start-up order and exit codes.
+
+Exit codes: 0 after a clean stop (SIGTERM/SIGINT) or a passing ``--check``; 2 for a
+bad command line or configuration (nothing was opened); 1 when the bus or the
+metrics endpoint cannot be opened.
+"""
 
 from __future__ import annotations
 
+import argparse
+import logging
+import re
+import signal
+import socket
 import sys
+import threading
+from pathlib import Path
+
+from prometheus_client import CollectorRegistry
+
+from . import __version__
+from .app import Service, run
+from .config import ConfigError, load_config
+from .telemetry import Metrics, serve
+from .transport import Bus, BusError, add_bus_arguments, settings_from_args
+
+_INSTANCE = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="kf-service",
+        description="Per-fiducial Kalman filtering of optical-tracker streams over Zenoh.",
+    )
+    parser.add_argument(
+        "--config",
+        required=True,
+        type=Path,
+        metavar="PATH",
+        help="YAML configuration (see deploy/or.yaml)",
+    )
+    parser.add_argument(
+        "--check", action="store_true", help="validate the configuration and exit (0 ok, 2 invalid)"
+    )
+    add_bus_arguments(parser)
+    parser.add_argument(
+        "--metrics-port",
+        type=int,
+        default=None,
+        metavar="N",
+        help="Prometheus port (default: the config's, 9464)",
+    )
+    parser.add_argument(
+        "--instance",
+        default=None,
+        metavar="NAME",
+        help="instance name for the liveliness and state keys (default: host)",
+    )
+    parser.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help="log threshold",
+    )
+    parser.add_argument("--version", action="version", version=f"kf-service {__version__}")
+    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Say clearly that this command is not built yet; exit 2."""
-    print("kf-service: not yet implemented", file=sys.stderr)
-    return 2
+    """Run the daemon; return its exit code."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level,
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s kf-service: %(message)s",
+    )
+    log = logging.getLogger("kf_service")
+    try:
+        loaded = load_config(args.config)
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    instance = args.instance or socket.gethostname()
+    if not _INSTANCE.match(instance):
+        print(f"--instance: {instance!r} must be letters, digits, '_', '-', '.'", file=sys.stderr)
+        return 2
+    port = loaded.service.metrics.port if args.metrics_port is None else args.metrics_port
+    if not 0 <= port <= 65535:
+        print(f"--metrics-port: {port} is not a port number", file=sys.stderr)
+        return 2
+    if args.check:
+        print(f"{args.config}: ok (digest {loaded.digest})")
+        return 0
+
+    base = loaded.service.zenoh.bus_settings(args.config.parent)
+    settings = settings_from_args(args, base)
+    registry = CollectorRegistry()
+    metrics = Metrics(registry)
+    try:
+        server, bound_port = serve(registry, port, loaded.service.metrics.bind)
+    except OSError as exc:
+        log.error("cannot serve metrics on %s:%d: %s", loaded.service.metrics.bind, port, exc)
+        return 1
+    try:
+        bus = Bus(settings)
+    except BusError as exc:
+        log.error("%s", exc)
+        server.shutdown()
+        return 1
+    log.info(
+        "kf-service %s: config %s (digest %s), metrics on http://%s:%d/metrics, zenoh %s%s%s",
+        __version__, args.config, loaded.digest, loaded.service.metrics.bind, bound_port,
+        settings.mode,
+        f" listen {','.join(settings.listen)}" if settings.listen else "",
+        f" connect {','.join(settings.connect)}" if settings.connect else "",
+    )  # fmt: skip
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("%s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        run(Service(loaded, instance, metrics), bus, stop)
+    finally:
+        server.shutdown()
+    return 0
 
 
 if __name__ == "__main__":

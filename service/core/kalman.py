@@ -171,16 +171,19 @@ class FilterBank:
 
     def _step_steady(self, z_mm: FloatArray, gain: _SteadyGain) -> StepResult | None:
         """The frozen-gain step, or None (nothing changed) if a fiducial was not seen."""
-        self._w[:, 9:12] = z_mm
+        # ``ndarray.dot`` rather than ``@``: for these tiny operands the call overhead
+        # dominates, and ``dot`` reaches BLAS with about half of it (measured).
+        w = self._w
+        w[:, 9:12] = z_mm
         # [x_k | 0 | y_k] = [x_{k-1} | z_k | ·] · G, where per axis
         #   x_k = (I − K H) A x_{k-1} + K z_k   (= x⁻ + K (z − H x⁻), x⁻ = A x_{k-1})
         #   y_k = z_k − H A x_{k-1}             (the innovation)
-        out = self._w @ gain.g
+        out = w.dot(gain.g)
         y = out[:, 12:]
         # NIS = yᵀ S⁻¹ y  (S diagonal across axes)
-        nis = (y * y) @ gain.s_inv
-        # A NaN row of z (not seen) poisons this sum; the general step handles it.
-        if not math.isfinite(nis @ gain.ones_n):
+        nis = (y * y).dot(gain.s_inv)
+        # A non-finite z (not seen) poisons this sum; the general step redoes the frame.
+        if not math.isfinite(nis.dot(gain.ones_n)):
             return None
         # The product is the next buffer; earlier results keep their own arrays.
         self._w = out
@@ -204,7 +207,8 @@ class FilterBank:
         # P⁻_k = A P_{k-1} Aᵀ + Q
         pg_prior = a @ self.pg @ a.T + q
 
-        seen = ~np.isnan(z_mm).any(axis=1)
+        # Any non-finite coordinate means not seen: an inf must never enter a state.
+        seen = np.isfinite(z_mm).all(axis=1)
         live = self.group != _UNINITIALISED
         upd = seen & live
         start = seen & ~live

@@ -1,0 +1,386 @@
+"""One (tracker, array) stream: acceptance rules, the tracker, and alert state.
+
+``ArrayPipeline.on_frame(frame, arrival_ns)`` decides whether a RawFrame is accepted,
+steps the array's numeric tracker (``service/core``), and returns what happened: the
+FilteredFrame to publish, alert edges, rejection reason, frames dropped, restarts.
+``on_tick(now_ns)`` raises ``stale``. No I/O and no clock of its own: the app passes
+times in and publishes and counts what comes out, so every rule here is unit-tested
+frame by frame.
+
+A rejected frame changes nothing, not even the expected seq.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import ServiceConfig
+from .core.tracker import ArrayTracker, FiducialStatus, TrackResult
+from .wire import (
+    PROTOCOL_VERSION,
+    Alert,
+    AlertKind,
+    ArrayState,
+    FiducialState,
+    FilteredFiducial,
+    FilteredFrame,
+    Pose,
+    RawFrame,
+    Severity,
+    Status,
+)
+
+#: Coordinates beyond this are not a tracker's measurement (mm, any axis).
+MAX_ABS_COORD_MM = 10_000.0
+STATUS_NAMES: tuple[Status, ...] = (
+    "init", "tracking", "coasting", "rejected", "reconstructed", "lost",
+)  # fmt: skip
+assert [s.name.lower() for s in FiducialStatus] == list(STATUS_NAMES)
+
+SEVERITY: dict[AlertKind, Severity] = {
+    "missing": "warning",
+    "lost": "critical",
+    "stale": "critical",
+    "occluded": "warning",
+    "geometry": "warning",
+}
+
+TrackerFactory = Callable[[list[int]], ArrayTracker]
+
+
+class FrameRejectedError(Exception):
+    """A frame that fails a check; ``reason`` is a kf_frames_rejected_total label."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(detail)
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass
+class FrameOutcome:
+    """What one raw frame did to the stream."""
+
+    filtered: FilteredFrame | None = None
+    alerts: list[Alert] = field(default_factory=list)
+    rejected: FrameRejectedError | None = None
+    dropped: int = 0
+    restarted: bool = False
+
+
+@dataclass
+class _FiducialTrack:
+    """Alert bookkeeping of one fiducial (its filter lives in the tracker)."""
+
+    seen_before: bool = False
+    absent_frames: int = 0
+    missing: bool = False
+    lost: bool = False
+    occluded: bool = False
+
+
+def check_frame(frame: RawFrame) -> None:
+    """Reject frames that are well-formed but impossible (reason ``invalid``/``malformed``)."""
+    if frame.v != PROTOCOL_VERSION:
+        raise FrameRejectedError("malformed", f"unsupported payload version v={frame.v}")
+    if frame.seq < 0:
+        raise FrameRejectedError("invalid", f"negative seq {frame.seq}")
+    if not frame.fiducials:
+        raise FrameRejectedError("invalid", "no fiducials")
+    ids = [f.id for f in frame.fiducials]
+    if len(set(ids)) != len(ids):
+        raise FrameRejectedError("invalid", f"duplicate fiducial ids in {ids}")
+    for fid in frame.fiducials:
+        if fid.xyz is None:
+            continue
+        for c in fid.xyz:
+            if not (math.isfinite(c) and abs(c) <= MAX_ABS_COORD_MM):
+                raise FrameRejectedError(
+                    "invalid", f"fiducial {fid.id}: coordinate {c!r} out of range"
+                )
+
+
+class ArrayPipeline:
+    """The state of one (tracker, array) stream.
+
+    Args:
+        tracker_name, array_name: the key segments of the stream.
+        config: the service configuration (alert thresholds).
+        make_tracker: builds the numeric tracker for fiducial ids in row order.
+    """
+
+    def __init__(
+        self,
+        tracker_name: str,
+        array_name: str,
+        config: ServiceConfig,
+        make_tracker: TrackerFactory,
+    ) -> None:
+        self.tracker_name = tracker_name
+        self.array_name = array_name
+        self._alerts_cfg = config.alerts
+        self._make_tracker = make_tracker
+        self.ids: list[int] = []
+        self._row: dict[int, int] = {}
+        self._tracker: ArrayTracker | None = None
+        self._tracks: list[_FiducialTrack] = []
+        self.last_seq = -1
+        self.last_t_ns = 0
+        self.last_arrival_ns: int | None = None
+        self._status: list[Status] = []
+        self._stale = False
+        self._geometry = False
+        #: Active alerts by (kind, fiducial); the state queryable lists them.
+        self.active: dict[tuple[str, int | None], Alert] = {}
+
+    # -- the frame --------------------------------------------------------------------
+
+    def on_frame(self, frame: RawFrame, arrival_ns: int) -> FrameOutcome:
+        """Accept or reject ``frame``; ``arrival_ns`` is the service's monotonic clock."""
+        outcome = FrameOutcome()
+        try:
+            check_frame(frame)
+            gap = self._check_sequence(frame)
+        except FrameRejectedError as rejected:
+            outcome.rejected = rejected
+            return outcome
+        if gap is None:  # the tracker restarted: begin again from this frame
+            outcome.restarted = True
+            outcome.alerts += self._clear_all(frame, "stream restarted")
+            self._reset_stream()
+            gap = 0
+        outcome.dropped = gap
+        dt_s = (frame.t_ns - self.last_t_ns) * 1e-9 if self.last_seq >= 0 else 1.0
+        if self._stale:
+            self._stale = False
+            outcome.alerts.append(self._edge(frame, "stale", None, False, None, "frames again"))
+        self._ensure_rows(frame)
+        z_mm = np.full((len(self.ids), 3), np.nan)
+        for fid in frame.fiducials:
+            if fid.xyz is not None:
+                z_mm[self._row[fid.id]] = fid.xyz
+        outcome.alerts += self._absence_alerts(frame, z_mm, gap)
+        assert self._tracker is not None
+        result = self._tracker.step(z_mm, dt_s)
+        outcome.alerts += self._result_alerts(frame, result)
+        outcome.filtered = self._filtered(frame, result)
+        self.last_seq, self.last_t_ns = frame.seq, frame.t_ns
+        self.last_arrival_ns = arrival_ns
+        return outcome
+
+    def on_tick(self, now_ns: int) -> list[Alert]:
+        """Raise ``stale`` if no frame arrived for ``stale_after_s`` (service clock)."""
+        if self._stale or self.last_arrival_ns is None:
+            return []
+        silent_s = (now_ns - self.last_arrival_ns) * 1e-9
+        if silent_s < self._alerts_cfg.stale_after_s:
+            return []
+        self._stale = True
+        message = f"no frame for {silent_s * 1e3:.0f} ms"
+        return [self._edge(None, "stale", None, True, round(silent_s, 6), message)]
+
+    def state(self) -> ArrayState:
+        """This stream for the service's state reply."""
+        return ArrayState(
+            tracker=self.tracker_name,
+            array=self.array_name,
+            last_seq=self.last_seq,
+            last_t_ns=self.last_t_ns,
+            fiducials=[
+                FiducialState(id=i, status=s) for i, s in zip(self.ids, self._status, strict=True)
+            ],
+        )
+
+    @property
+    def live_filters(self) -> int:
+        """Fiducials whose filter holds a state."""
+        return sum(status != "lost" for status in self._status)
+
+    # -- acceptance ---------------------------------------------------------------------
+
+    def _check_sequence(self, frame: RawFrame) -> int | None:
+        """Frames skipped before this one, None for a tracker restart; or raise."""
+        if self.last_seq < 0:
+            return 0
+        if frame.seq == self.last_seq:
+            raise FrameRejectedError("duplicate", f"seq {frame.seq} again")
+        if frame.seq < self.last_seq:
+            if frame.seq == 0 and frame.t_ns > self.last_t_ns:
+                return None
+            raise FrameRejectedError("out_of_order", f"seq {frame.seq} after {self.last_seq}")
+        if frame.t_ns <= self.last_t_ns:
+            raise FrameRejectedError("invalid", f"t_ns {frame.t_ns} not after {self.last_t_ns}")
+        return frame.seq - self.last_seq - 1
+
+    def _reset_stream(self) -> None:
+        self.ids, self._row, self._tracker, self._tracks = [], {}, None, []
+        self.last_seq, self.last_t_ns = -1, 0
+        self._status = []
+
+    def _ensure_rows(self, frame: RawFrame) -> None:
+        """Give every fiducial id a row; a new id rebuilds the tracker with all ids."""
+        new = [f.id for f in frame.fiducials if f.id not in self._row]
+        if not new and self._tracker is not None:
+            return
+        self.ids = self.ids + new
+        self._row = {fid: row for row, fid in enumerate(self.ids)}
+        self._tracker = self._make_tracker(self.ids)
+        self._tracks = self._tracks + [_FiducialTrack() for _ in new]
+        for track in self._tracks:  # every filter restarts with the new tracker
+            track.absent_frames = 0
+        self._status = ["lost"] * len(self.ids)
+
+    # -- alerts -------------------------------------------------------------------------
+
+    def _edge(
+        self,
+        frame: RawFrame | None,
+        kind: AlertKind,
+        fiducial: int | None,
+        active: bool,
+        value: float | None,
+        message: str,
+    ) -> Alert:
+        """An alert edge on ``frame`` (None: the last accepted one); tracks what is active."""
+        alert = Alert(
+            seq=frame.seq if frame is not None else self.last_seq,
+            t_ns=frame.t_ns if frame is not None else self.last_t_ns,
+            kind=kind,
+            active=active,
+            fiducial=fiducial,
+            severity=SEVERITY[kind],
+            value=value,
+            message=message,
+        )
+        if active:
+            self.active[(kind, fiducial)] = alert
+        else:
+            self.active.pop((kind, fiducial), None)
+        return alert
+
+    def _absence_alerts(self, frame: RawFrame, z_mm: np.ndarray, gap: int) -> list[Alert]:
+        """``missing`` and ``lost`` edges; resets the filters of newly lost fiducials."""
+        cfg = self._alerts_cfg
+        alerts: list[Alert] = []
+        seen = ~np.isnan(z_mm).any(axis=1)
+        lost_rows = np.zeros(len(self.ids), dtype=bool)
+        for row, (fid, track) in enumerate(zip(self.ids, self._tracks, strict=True)):
+            if seen[row]:
+                track.absent_frames = 0
+                if track.missing:
+                    track.missing = False
+                    alerts.append(self._edge(frame, "missing", fid, False, None, "seen again"))
+                if track.lost:
+                    track.lost = False
+                    alerts.append(self._edge(frame, "lost", fid, False, None, "re-acquired"))
+                track.seen_before = True
+                continue
+            if not track.seen_before:
+                continue
+            track.absent_frames += 1 + gap
+            if not track.missing and track.absent_frames >= cfg.missing_after_frames:
+                track.missing = True
+                alerts.append(
+                    self._edge(
+                        frame, "missing", fid, True, float(track.absent_frames),
+                        f"not seen for {track.absent_frames} frames",
+                    )
+                )  # fmt: skip
+            if not track.lost and track.absent_frames > cfg.lost_after_frames:
+                track.lost = True
+                lost_rows[row] = True
+                alerts.append(
+                    self._edge(
+                        frame, "lost", fid, True, float(track.absent_frames),
+                        f"coasted {track.absent_frames} frames: filter dropped",
+                    )
+                )  # fmt: skip
+        if lost_rows.any():
+            assert self._tracker is not None
+            self._tracker.reset(lost_rows)
+        return alerts
+
+    def _result_alerts(self, frame: RawFrame, result: TrackResult) -> list[Alert]:
+        """``occluded`` and ``geometry`` edges from the tracker's judgement."""
+        alerts: list[Alert] = []
+        if result.occluded is not None:
+            shift = result.occlusion_shift_mm
+            for row, (fid, track) in enumerate(zip(self.ids, self._tracks, strict=True)):
+                now = bool(result.occluded[row])
+                if now == track.occluded:
+                    continue
+                track.occluded = now
+                value = None
+                if now and shift is not None and math.isfinite(shift[row]):
+                    value = round(float(shift[row]), 4)
+                message = f"shifted by {value} mm" if now else "no longer shifted"
+                alerts.append(self._edge(frame, "occluded", fid, now, value, message))
+        if result.geometry_alarm != self._geometry:
+            self._geometry = result.geometry_alarm
+            fre = result.pose.fre_mm if result.pose is not None else None
+            value = round(fre, 4) if fre is not None and math.isfinite(fre) else None
+            message = "fit residual above limit" if self._geometry else "fit residual back in limit"
+            alerts.append(self._edge(frame, "geometry", None, self._geometry, value, message))
+        return alerts
+
+    def _clear_all(self, frame: RawFrame, message: str) -> list[Alert]:
+        cleared = [
+            self._edge(frame, alert.kind, alert.fiducial, False, None, message)
+            for alert in list(self.active.values())
+        ]
+        self._stale = self._geometry = False
+        return cleared
+
+    # -- the published frame ---------------------------------------------------------------
+
+    def _filtered(self, frame: RawFrame, result: TrackResult) -> FilteredFrame:
+        positions = result.position_mm.tolist()
+        velocities = result.velocity_mm_s.tolist()
+        stds = result.std_mm.tolist()
+        nis = result.nis.tolist()
+        fiducials = []
+        statuses: list[Status] = []
+        for row, fid in enumerate(self.ids):
+            status = STATUS_NAMES[result.status[row]]
+            xyz, vel, std = positions[row], velocities[row], stds[row]
+            if status == "lost" or not all(map(math.isfinite, xyz + vel + std)):
+                status = "lost"
+                fiducials.append(FilteredFiducial(fid, None, None, None, "lost", None))
+            else:
+                n = nis[row]
+                fiducials.append(
+                    FilteredFiducial(
+                        fid, tuple(xyz), tuple(vel), tuple(std), status,
+                        n if math.isfinite(n) else None,
+                    )
+                )  # fmt: skip
+            statuses.append(status)
+        self._status = statuses
+        return FilteredFrame(
+            seq=frame.seq,
+            t_ns=frame.t_ns,
+            t_pub_ns=0,
+            fiducials=fiducials,
+            pose=self._pose(result),
+        )
+
+    def _pose(self, result: TrackResult) -> Pose | None:
+        pose = result.pose
+        if pose is None:
+            return None
+        rotation = pose.rotation.ravel().tolist()
+        translation = pose.translation_mm.tolist()
+        if not all(map(math.isfinite, rotation + translation + [pose.fre_mm])):
+            return None
+        return Pose(
+            R=tuple(rotation),
+            t=tuple(translation),
+            fre_mm=pose.fre_mm,
+            fiducials_used=[
+                fid for fid, used in zip(self.ids, pose.used.tolist(), strict=True) if used
+            ],
+        )
