@@ -1,0 +1,189 @@
+"""The acceptance and alert rules of one stream, frame by frame (no bus, no clock)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kf_service.assembly import build_tracker
+from kf_service.config import AlertConfig, ServiceConfig
+from kf_service.pipeline import ArrayPipeline, FrameOutcome
+from kf_service.wire import Alert, RawFiducial, RawFrame
+
+PERIOD_NS = 5_000_000
+T0_NS = 1_700_000_000_000_000_000
+
+
+def make_pipeline(config: ServiceConfig | None = None) -> ArrayPipeline:
+    cfg = config or ServiceConfig()
+    return ArrayPipeline("trk", "arr", cfg, lambda ids: build_tracker(cfg, "arr", ids))
+
+
+def frame(
+    seq: int,
+    seen: dict[int, tuple[float, float, float] | None] | None = None,
+    t_ns: int | None = None,
+) -> RawFrame:
+    seen = {1: (0.0, 0.0, 1000.0), 2: (50.0, 0.0, 1000.0)} if seen is None else seen
+    return RawFrame(
+        seq=seq,
+        t_ns=T0_NS + seq * PERIOD_NS if t_ns is None else t_ns,
+        fiducials=[RawFiducial(i, xyz) for i, xyz in seen.items()],
+    )
+
+
+def feed(pipeline: ArrayPipeline, frames: list[RawFrame]) -> list[FrameOutcome]:
+    return [pipeline.on_frame(f, arrival_ns=i * PERIOD_NS) for i, f in enumerate(frames)]
+
+
+def edges(outcomes: list[FrameOutcome]) -> list[tuple[int, str, int | None, bool]]:
+    out = []
+    for outcome in outcomes:
+        out += [(a.seq, a.kind, a.fiducial, a.active) for a in outcome.alerts]
+    return out
+
+
+def test_every_accepted_frame_is_filtered_like_the_core() -> None:
+    pipeline = make_pipeline()
+    rng = np.random.default_rng(3)
+    truth = np.array([[0.0, 0.0, 1000.0], [50.0, 0.0, 1000.0]])
+    zs = truth + rng.normal(scale=0.15, size=(30, 2, 3))
+    frames = [frame(k, {1: tuple(zs[k, 0]), 2: tuple(zs[k, 1])}) for k in range(30)]
+    outcomes = feed(pipeline, frames)
+    reference = build_tracker(ServiceConfig(), "arr", [1, 2])
+    for k, outcome in enumerate(outcomes):
+        assert outcome.filtered is not None and outcome.rejected is None
+        expected = reference.step(zs[k], 1.0 if k == 0 else PERIOD_NS * 1e-9)
+        got = np.array([f.xyz for f in outcome.filtered.fiducials])
+        np.testing.assert_allclose(got, expected.position_mm, rtol=0, atol=1e-12)
+    assert outcomes[0].filtered is not None
+    assert [f.status for f in outcomes[0].filtered.fiducials] == ["init", "init"]
+    assert outcomes[-1].filtered is not None
+    assert {f.status for f in outcomes[-1].filtered.fiducials} == {"tracking"}
+
+
+@pytest.mark.parametrize(
+    ("bad", "reason"),
+    [
+        (RawFrame(seq=5, t_ns=T0_NS + 5 * PERIOD_NS, fiducials=[], v=1), "invalid"),
+        (RawFrame(seq=5, t_ns=T0_NS + 5 * PERIOD_NS, fiducials=[RawFiducial(1)], v=2), "malformed"),
+        (frame(5, {1: (float("nan"), 0.0, 0.0)}), "invalid"),
+        (frame(5, {1: (float("inf"), 0.0, 0.0)}), "invalid"),
+        (frame(5, {1: (0.0, 0.0, 10_000.5)}), "invalid"),
+        (RawFrame(seq=5, t_ns=T0_NS + 5 * PERIOD_NS,
+                  fiducials=[RawFiducial(1, (0.0, 0.0, 0.0)), RawFiducial(1, None)]), "invalid"),
+        (frame(-1), "invalid"),
+        (frame(5, t_ns=T0_NS + 2 * PERIOD_NS), "invalid"),
+        (frame(2), "duplicate"),
+        (frame(1), "out_of_order"),
+        (frame(0, t_ns=T0_NS), "out_of_order"),
+    ],
+)  # fmt: skip
+def test_rejected_frames_change_nothing(bad: RawFrame, reason: str) -> None:
+    pipeline = make_pipeline()
+    feed(pipeline, [frame(0), frame(1), frame(2)])
+    before = (pipeline.last_seq, pipeline.last_t_ns, pipeline.ids, dict(pipeline.active))
+    probe = np.array([[0.0, 0.0, 1000.0], [50.0, 0.0, 1000.0]])
+    outcome = pipeline.on_frame(bad, arrival_ns=0)
+    assert outcome.rejected is not None and outcome.rejected.reason == reason
+    assert outcome.filtered is None and outcome.alerts == []
+    assert (pipeline.last_seq, pipeline.last_t_ns, pipeline.ids, dict(pipeline.active)) == before
+    # ... and the stream goes on with the next good frame, exactly as if nothing came
+    twin = make_pipeline()
+    feed(twin, [frame(0), frame(1), frame(2)])
+    after_bad = pipeline.on_frame(frame(3, {1: tuple(probe[0]), 2: tuple(probe[1])}), 0)
+    after_none = twin.on_frame(frame(3, {1: tuple(probe[0]), 2: tuple(probe[1])}), 0)
+    assert after_bad.filtered is not None and after_none.filtered is not None
+    assert after_bad.filtered.fiducials == after_none.filtered.fiducials
+
+
+def test_seq_gap_is_counted_and_predicted_across_the_real_dt() -> None:
+    pipeline = make_pipeline()
+    outcomes = feed(pipeline, [frame(0), frame(1), frame(7)])
+    assert [o.dropped for o in outcomes] == [0, 0, 5]
+    assert outcomes[2].filtered is not None and outcomes[2].filtered.seq == 7
+
+
+def test_tracker_restart_reinitialises_the_filters() -> None:
+    pipeline = make_pipeline()
+    feed(pipeline, [frame(k) for k in range(10)])
+    restart = frame(0, t_ns=T0_NS + 100 * PERIOD_NS)
+    outcome = pipeline.on_frame(restart, arrival_ns=0)
+    assert outcome.restarted and outcome.filtered is not None
+    assert {f.status for f in outcome.filtered.fiducials} == {"init"}
+    assert pipeline.on_frame(frame(1, t_ns=T0_NS + 101 * PERIOD_NS), 0).filtered is not None
+
+
+def test_missing_raised_after_two_frames_and_cleared_when_seen() -> None:
+    pipeline = make_pipeline()
+    both = {1: (0.0, 0.0, 1000.0), 2: (50.0, 0.0, 1000.0)}
+    only1: dict[int, tuple[float, float, float] | None] = {1: (0.0, 0.0, 1000.0), 2: None}
+    frames = [frame(0, both), frame(1, only1), frame(2, only1), frame(3, only1), frame(4, both)]
+    assert edges(feed(pipeline, frames)) == [(2, "missing", 2, True), (4, "missing", 2, False)]
+
+
+def test_a_fiducial_never_seen_is_not_missing() -> None:
+    pipeline = make_pipeline()
+    never2: dict[int, tuple[float, float, float] | None] = {1: (0.0, 0.0, 1000.0), 2: None}
+    assert edges(feed(pipeline, [frame(k, never2) for k in range(60)])) == []
+
+
+def test_lost_after_coasting_too_long_then_reinitialised() -> None:
+    config = ServiceConfig(alerts=AlertConfig(missing_after_frames=2, lost_after_frames=5))
+    pipeline = make_pipeline(config)
+    both = {1: (0.0, 0.0, 1000.0), 2: (50.0, 0.0, 1000.0)}
+    gone: dict[int, tuple[float, float, float] | None] = {1: (0.0, 0.0, 1000.0), 2: None}
+    frames = [frame(0, both)] + [frame(k, gone) for k in range(1, 8)] + [frame(8, both)]
+    outcomes = feed(pipeline, frames)
+    assert edges(outcomes) == [
+        (2, "missing", 2, True),
+        (6, "lost", 2, True),
+        (8, "missing", 2, False),
+        (8, "lost", 2, False),
+    ]
+    statuses = [o.filtered.fiducials[1].status for o in outcomes if o.filtered]
+    assert statuses[5] == "coasting" and statuses[6] == "lost" and statuses[8] == "init"
+    assert outcomes[6].filtered is not None and outcomes[6].filtered.fiducials[1].xyz is None
+
+
+def test_a_long_seq_gap_counts_towards_lost() -> None:
+    config = ServiceConfig(alerts=AlertConfig(lost_after_frames=5))
+    pipeline = make_pipeline(config)
+    gone: dict[int, tuple[float, float, float] | None] = {1: (0.0, 0.0, 1000.0), 2: None}
+    outcomes = feed(pipeline, [frame(0), frame(10, gone)])
+    kinds = [(a.kind, a.active) for a in outcomes[1].alerts]
+    assert ("missing", True) in kinds and ("lost", True) in kinds
+
+
+def test_stale_raised_by_the_timer_and_cleared_by_the_next_frame() -> None:
+    pipeline = make_pipeline()
+    assert pipeline.on_tick(now_ns=10**9) == []  # nothing heard yet: nothing stale
+    pipeline.on_frame(frame(0), arrival_ns=0)
+    assert pipeline.on_tick(now_ns=99_000_000) == []
+    raised = pipeline.on_tick(now_ns=100_000_000)
+    assert [(a.kind, a.active, a.fiducial) for a in raised] == [("stale", True, None)]
+    assert pipeline.on_tick(now_ns=200_000_000) == []  # edge-triggered: once
+    assert ("stale", None) in pipeline.active
+    cleared = pipeline.on_frame(frame(1), arrival_ns=210_000_000).alerts
+    assert [(a.kind, a.active) for a in cleared] == [("stale", False)]
+    assert pipeline.active == {}
+
+
+def test_state_lists_fiducials_and_active_alerts() -> None:
+    pipeline = make_pipeline()
+    gone: dict[int, tuple[float, float, float] | None] = {1: (0.0, 0.0, 1000.0), 2: None}
+    feed(pipeline, [frame(0), frame(1, gone), frame(2, gone)])
+    state = pipeline.state()
+    assert state.last_seq == 2
+    assert [(f.id, f.status) for f in state.fiducials] == [(1, "tracking"), (2, "coasting")]
+    assert all(isinstance(a, Alert) and a.active for a in pipeline.active.values())
+    assert list(pipeline.active) == [("missing", 2)]
+
+
+def test_a_new_fiducial_id_joins_the_stream() -> None:
+    pipeline = make_pipeline()
+    feed(pipeline, [frame(0), frame(1)])
+    three = {1: (0.0, 0.0, 1000.0), 2: (50.0, 0.0, 1000.0), 3: (0.0, 50.0, 1000.0)}
+    outcome = pipeline.on_frame(frame(2, three), arrival_ns=0)
+    assert outcome.filtered is not None
+    assert [f.id for f in outcome.filtered.fiducials] == [1, 2, 3]
