@@ -140,16 +140,23 @@ class Bus:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def publisher(self, key: str, *, express: bool = True) -> Callable[[bytes], None]:
+    def publisher(
+        self, key: str, *, express: bool = True, drop_when_congested: bool = True
+    ) -> Callable[[bytes], None]:
         """A function that publishes JSON bytes on ``key``.
 
         ``express`` sends each message at once rather than batching it with others: a
-        fresh pose is worth more than a few bytes of framing.
+        fresh pose is worth more than a few bytes of framing. For the same reason a
+        congested link drops rather than blocks, except for publishers that must not
+        lose a message (replays, tests that count every frame).
         """
+        congestion = (
+            zenoh.CongestionControl.DROP if drop_when_congested else zenoh.CongestionControl.BLOCK
+        )
         pub = self.session.declare_publisher(
             key,
             encoding=zenoh.Encoding(ENCODING),
-            congestion_control=zenoh.CongestionControl.DROP,
+            congestion_control=congestion,
             priority=zenoh.Priority.REAL_TIME,
             express=express,
         )
