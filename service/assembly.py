@@ -1,24 +1,79 @@
 """Builds the numeric tracker of one array from the service configuration.
 
 The one place where configuration (pydantic) meets the pure core: the pipeline asks
-for a tracker, this module decides which noise model and options it gets.
+for a tracker, this module decides which noise model and options it gets. The paper's
+model gets no gate and no occlusion tests unless the file turns them on, so
+``deploy/paper.yaml`` stays exactly the paper.
 """
 
 from __future__ import annotations
 
-from .config import FilterConfig, ServiceConfig
+import numpy as np
+
+from .config import ArrayConfig, FilterConfig, ServiceConfig
 from .core import PaperNoise, ProcessNoise, WhiteJerkNoise
-from .core.tracker import ArrayTracker
+from .core.adaptive import SwitchSettings
+from .core.occlusion import LatchSettings
+from .core.tracker import ArrayTracker, GateSettings, GeometrySettings
 
 
 def process_noise(config: FilterConfig) -> ProcessNoise:
-    """The process-noise model the filter section names."""
+    """The process-noise model the filter section names (the still one for ``adaptive``)."""
     if config.model == "white_jerk":
         return WhiteJerkNoise(config.q_jerk_mm2_s5)
     return PaperNoise(config.q)
 
 
+def _geometry(
+    config: FilterConfig, array: ArrayConfig, fiducial_ids: list[int]
+) -> GeometrySettings | None:
+    """The array's geometry in the pipeline's row order, or None if a row has none."""
+    if not all(fid in array.fiducials for fid in fiducial_ids) or len(fiducial_ids) < 3:
+        return None
+    o = config.occlusion
+    return GeometrySettings(
+        geometry_mm=np.array([array.fiducials[fid] for fid in fiducial_ids], dtype=float),
+        fre_max_mm=array.fre_max_mm,
+        fre_frames=o.fre_frames,
+        detect_window=o.detect_window,
+        clear_window=o.clear_window,
+        latch=LatchSettings(o.on_level, o.off_level, o.confirm_frames, o.clear_frames),
+        tie_ratio=o.tie_ratio,
+    )
+
+
 def build_tracker(config: ServiceConfig, array: str, fiducial_ids: list[int]) -> ArrayTracker:
-    """The tracker for ``array`` whose fiducials, in row order, are ``fiducial_ids``."""
+    """The tracker for ``array`` whose fiducials, in row order, are ``fiducial_ids``.
+
+    Geometry comes from the ``arrays`` entry named ``array``; an array without one, or
+    whose stream carries a fiducial id the entry does not list, is tracked fiducial by
+    fiducial (no pose, no occlusion tests).
+    """
     f = config.filter
-    return ArrayTracker(len(fiducial_ids), process_noise(f), f.r_mm2, f.p0_diag)
+    moving = switch = None
+    if f.model == "adaptive":
+        a = f.adaptive
+        moving = WhiteJerkNoise(a.moving_q_jerk_mm2_s5)
+        switch = SwitchSettings(
+            enter_nis=a.enter_nis,
+            smoothing=a.smoothing,
+            still_speed_mm_s=a.still_speed_mm_s,
+            still_frames=a.still_frames,
+            settle_frames=a.settle_frames,
+        )
+    gate = GateSettings(f.gate.nis_gate, f.gate.max_consecutive) if f.gate_on else None
+    geometry = None
+    if f.occlusion_on:
+        entry = next((entry for entry in config.arrays if entry.name == array), None)
+        if entry is not None:
+            geometry = _geometry(f, entry, fiducial_ids)
+    return ArrayTracker(
+        len(fiducial_ids),
+        process_noise(f),
+        f.r_mm2,
+        f.p0_diag,
+        moving_noise=moving,
+        switch=switch,
+        gate=gate,
+        geometry=geometry,
+    )

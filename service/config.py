@@ -32,14 +32,78 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class FilterConfig(_Section):
-    """The per-fiducial Kalman filter (``service/core``)."""
+class AdaptiveConfig(_Section):
+    """The motion-adaptive model (``model: adaptive``): still and moving banks, one switch.
 
-    model: Literal["paper", "white_jerk"] = "paper"
+    The still model is the paper's ``Q = q·I`` (``filter.q``); the moving one is white
+    jerk with ``moving_q_jerk_mm2_s5``. See ``docs/robustness.md`` for how they were tuned.
+    """
+
+    moving_q_jerk_mm2_s5: PositiveFloat = 1e5
+    enter_nis: PositiveFloat = 6.0
+    smoothing: float = Field(0.3, gt=0, le=1)
+    still_speed_mm_s: PositiveFloat = 5.0
+    still_frames: int = Field(20, ge=1)
+    settle_frames: int = Field(60, ge=1)
+
+
+class GateConfig(_Section):
+    """The spike gate: a measurement with predicted NIS above ``nis_gate`` is rejected.
+
+    ``enabled: null`` (the default) means on for every model except ``paper``.
+    """
+
+    enabled: bool | None = None
+    nis_gate: PositiveFloat = 30.0
+    max_consecutive: int = Field(2, ge=1)
+
+
+class OcclusionConfig(_Section):
+    """Occlusion tests, pose and reconstruction for arrays with geometry (``arrays``).
+
+    ``enabled: null`` (the default) means on for every model except ``paper``. Levels are
+    χ²-like statistics (dimensionless), windows and counts are frames.
+    """
+
+    enabled: bool | None = None
+    detect_window: int = Field(20, ge=2)
+    clear_window: int = Field(20, ge=2)
+    on_level: PositiveFloat = 40.0
+    off_level: PositiveFloat = 12.0
+    confirm_frames: int = Field(3, ge=1)
+    clear_frames: int = Field(5, ge=1)
+    tie_ratio: float = Field(0.7, gt=0, le=1)
+    fre_frames: int = Field(20, ge=1)
+
+
+class FilterConfig(_Section):
+    """The per-fiducial Kalman filter (``service/core``).
+
+    ``model``: ``paper`` (``Q = q·I``, exactly the paper), ``white_jerk`` (spectral density
+    ``q_jerk_mm2_s5``) or ``adaptive`` (the operating-room default: the paper's model
+    while the array is still, white jerk while it moves).
+    """
+
+    model: Literal["paper", "white_jerk", "adaptive"] = "adaptive"
     q: PositiveFloat = 1e-6
     q_jerk_mm2_s5: PositiveFloat = 1e4
     r_mm2: PositiveVector3 = (0.0225, 0.0225, 0.0441)
     p0_diag: PositiveVector3 = (1.0, 1.0, 1.0)
+    adaptive: AdaptiveConfig = AdaptiveConfig()
+    gate: GateConfig = GateConfig()
+    occlusion: OcclusionConfig = OcclusionConfig()
+
+    @property
+    def gate_on(self) -> bool:
+        """Whether the spike gate runs (``enabled: null`` → all models but ``paper``)."""
+        enabled = self.gate.enabled
+        return self.model != "paper" if enabled is None else enabled
+
+    @property
+    def occlusion_on(self) -> bool:
+        """Whether occlusion tests and pose run for arrays with geometry."""
+        enabled = self.occlusion.enabled
+        return self.model != "paper" if enabled is None else enabled
 
 
 class AlertConfig(_Section):

@@ -1,9 +1,18 @@
-"""One array's numeric tracking step: filter bank, gating and fiducial status.
+"""One array's numeric tracking step: gating, filtering, occlusion, pose, reconstruction.
 
 ``ArrayTracker.step`` takes one frame of measured positions and returns, per fiducial,
-what the service publishes: position, velocity, 1-σ, NIS and a status. It holds no
-notion of seq, keys, clocks or alerts; the pipeline (``service/pipeline.py``) owns
-those and calls ``reset`` when it declares a fiducial lost.
+what the service publishes: position, velocity, 1-σ, NIS and a status, plus the array's
+judgements (which fiducial is covered, its pose, whether the fit is out of limits). It
+holds no notion of seq, keys, clocks or alerts; the pipeline (``service/pipeline.py``)
+edge-detects those judgements into alerts and calls ``reset`` when it declares a
+fiducial lost. The order of one step:
+
+1. predict every filter and gate single-frame spikes (``occlusion.nis_gate``);
+2. step the filter (one bank, or the still/moving pair of ``adaptive``);
+3. with geometry: a windowed rigid-fit deletion test on the raw measurements names a
+   shifted fiducial (ties, as for shifts along a coplanar array's normal, go to the
+   fiducial whose own innovations jumped), with hysteresis (``occlusion.OcclusionLatch``);
+4. fit the pose to the trusted filtered positions, reconstruct the others from it.
 """
 
 from __future__ import annotations
@@ -14,8 +23,17 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import NDArray
 
-from .kalman import FilterBank
+from .adaptive import MotionAdaptiveFilter, SwitchSettings, predict
+from .geometry import DeletionTest, RigidFit, map_geometry, rigid_fit
+from .kalman import FilterBank, StepResult
 from .noise import ProcessNoise
+from .occlusion import (
+    LatchSettings,
+    OcclusionLatch,
+    WindowMean,
+    innovation_step_statistic,
+    nis_gate,
+)
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -46,6 +64,7 @@ class TrackResult:
         occlusion_shift_mm: estimated size of that shift, mm, NaN where not occluded, (N,).
         pose: the array's rigid pose, or None without geometry or < 3 trusted fiducials.
         geometry_alarm: the fit residual has stayed above the array's ``fre_max_mm``.
+        moving: the motion-adaptive filter is on its moving model this frame.
     """
 
     position_mm: FloatArray
@@ -57,6 +76,7 @@ class TrackResult:
     occlusion_shift_mm: FloatArray | None = None
     pose: PoseEstimate | None = None
     geometry_alarm: bool = False
+    moving: bool = False
 
 
 @dataclass(frozen=True)
@@ -76,14 +96,55 @@ class PoseEstimate:
     used: BoolArray = field(repr=False)
 
 
+@dataclass(frozen=True)
+class GateSettings:
+    """The spike gate: reject a measurement whose predicted NIS exceeds ``nis_gate``.
+
+    Attributes:
+        nis_gate: χ² (3 dof) level; 30 is exceeded by chance about once in 10⁶ tests.
+        max_consecutive: frames in a row one fiducial may be rejected (a step outlasts it).
+    """
+
+    nis_gate: float = 30.0
+    max_consecutive: int = 2
+
+
+@dataclass(frozen=True)
+class GeometrySettings:
+    """The array's rigid geometry and the occlusion tests that use it.
+
+    Attributes:
+        geometry_mm: fiducials in the array frame, rows in the tracker's order, (N, 3) mm.
+        fre_max_mm: ``geometry`` alarm above this FRE of the trusted fit, mm.
+        fre_frames: consecutive frames above (or below) ``fre_max_mm`` to raise (clear).
+        detect_window: frames in the deletion test's window.
+        clear_window: frames in the window of a latched fiducial's own residual.
+        latch: raise/clear levels and frame counts.
+        tie_ratio: candidates whose deletion statistic is within this ratio of the best
+            are indistinguishable by geometry; the innovation test picks among them.
+    """
+
+    geometry_mm: FloatArray
+    fre_max_mm: float = 0.5
+    fre_frames: int = 20
+    detect_window: int = 20
+    clear_window: int = 20
+    latch: LatchSettings = field(default_factory=LatchSettings)
+    tie_ratio: float = 0.7
+
+
 class ArrayTracker:
-    """Per-fiducial filters of one array.
+    """Filters, gate, occlusion tests and pose of one array.
 
     Args:
         n: number of fiducials.
-        noise: process-noise model.
+        noise: process-noise model (the still model when ``moving_noise`` is given).
         r_mm2: measurement variance per axis (3,), mm².
         p0_diag: initial covariance diagonal for ``[p, v, a]`` (3,).
+        moving_noise: the moving model; with it the tracker is motion-adaptive.
+        switch: thresholds of the still/moving switch (with ``moving_noise``).
+        gate: the spike gate, or None for none (the paper).
+        geometry: the array's geometry and occlusion settings, or None (no pose).
     """
 
     def __init__(
@@ -92,25 +153,214 @@ class ArrayTracker:
         noise: ProcessNoise,
         r_mm2: tuple[float, float, float],
         p0_diag: tuple[float, float, float],
+        *,
+        moving_noise: ProcessNoise | None = None,
+        switch: SwitchSettings | None = None,
+        gate: GateSettings | None = None,
+        geometry: GeometrySettings | None = None,
     ) -> None:
         self.n = n
-        self.bank = FilterBank(n, noise, r_mm2, p0_diag)
+        self.r_mm2 = np.asarray(r_mm2, dtype=np.float64)
+        self.adaptive: MotionAdaptiveFilter | None = None
+        if moving_noise is not None:
+            self.adaptive = MotionAdaptiveFilter(
+                n, noise, moving_noise, r_mm2, p0_diag, switch or SwitchSettings()
+            )
+            self.bank = self.adaptive.still
+        else:
+            self.bank = FilterBank(n, noise, r_mm2, p0_diag)
+        self.gate = gate
+        self._rejected_run = np.zeros(n, dtype=np.int64)
+        self.geometry = geometry
+        if geometry is not None:
+            if geometry.geometry_mm.shape != (n, 3):
+                raise ValueError(f"geometry_mm must have shape ({n}, 3)")
+            self._deletion = DeletionTest.build(geometry.geometry_mm, np.ones(n, dtype=bool))
+            self._latch = OcclusionLatch(n, geometry.latch)
+            self._detect = WindowMean(n, geometry.detect_window)
+            self._innov = WindowMean(n, geometry.detect_window)
+            self._clear = WindowMean(n, geometry.clear_window)
+            self._fre_run = 0
+            self._alarm = False
+            self._sigma = np.sqrt(self.r_mm2)
+
+    def _output_bank(self) -> FilterBank:
+        return self.adaptive.output_bank if self.adaptive is not None else self.bank
 
     def reset(self, rows: BoolArray) -> None:
         """Drop the filters of ``rows``; they restart at their next measurement."""
-        self.bank.reset(rows)
+        if self.adaptive is not None:
+            self.adaptive.reset(rows)
+        else:
+            self.bank.reset(rows)
+        self._rejected_run[rows] = 0
+        if self.geometry is not None:
+            self._latch.drop(rows)
+            for window in (self._detect, self._innov, self._clear):
+                window.clear(rows)
 
     def step(self, z_mm: FloatArray, dt_s: float) -> TrackResult:
-        """Filter one frame: ``z_mm`` (N, 3) mm with NaN rows for unseen fiducials."""
-        result = self.bank.step(z_mm, dt_s)
+        """Track one frame: ``z_mm`` (N, 3) mm with NaN rows for unseen fiducials."""
+        rejected = np.zeros(self.n, dtype=bool)
+        if self.gate is not None:
+            prior = predict(self._output_bank(), dt_s)
+            y = z_mm - prior.position_mm
+            nis_pred = np.einsum("ni,ni->n", y, y / prior.var_mm2)
+            rejected = nis_gate(
+                nis_pred, self.gate.nis_gate, self._rejected_run, self.gate.max_consecutive
+            )
+            self._rejected_run = np.where(rejected, self._rejected_run + 1, 0)
+            if rejected.any():
+                z_mm = z_mm.copy()
+                z_mm[rejected] = np.nan
+        if self.adaptive is not None:
+            result = self.adaptive.step(z_mm, dt_s)
+            live = self.adaptive.output_bank.initialised
+        else:
+            result = self.bank.step(z_mm, dt_s)
+            live = self.bank.initialised
         status = np.full(self.n, FiducialStatus.COASTING, dtype=np.int8)
         status[result.updated] = FiducialStatus.TRACKING
         status[result.initialised] = FiducialStatus.INIT
-        status[~self.bank.initialised] = FiducialStatus.LOST
+        status[rejected & live] = FiducialStatus.REJECTED
+        status[~live] = FiducialStatus.LOST
+        moving = self.adaptive is not None and self.adaptive.moving
+        if self.geometry is None:
+            return TrackResult(
+                position_mm=result.position_mm,
+                velocity_mm_s=result.velocity_mm_s,
+                std_mm=result.std_mm,
+                nis=result.nis,
+                status=status,
+                moving=moving,
+            )
+        return self._with_geometry(self.geometry, z_mm, result, status, live, moving)
+
+    # -- geometry: occlusion, pose, reconstruction ----------------------------------------
+
+    def _with_geometry(
+        self,
+        settings: GeometrySettings,
+        z_mm: FloatArray,
+        result: StepResult,
+        status: NDArray[np.int8],
+        live: BoolArray,
+        moving: bool,
+    ) -> TrackResult:
+        g = settings.geometry_mm
+        seen = np.isfinite(z_mm).all(axis=1) & live
+        self._push_detection(g, z_mm, result, seen)
+        if not self._latch.latched.any():
+            candidate, level = self._candidate(moving)
+            self._latch.update_raise(candidate, level)
+            if self._latch.latched.any():
+                self._clear.clear(np.ones(self.n, dtype=bool))
+        latched = self._latch.latched.copy()
+        trusted = live & ~latched
+        fit = rigid_fit(g[trusted], result.position_mm[trusted]) if trusted.sum() >= 3 else None
+        untrusted = ~trusted | ~seen
+        shift = np.full(self.n, np.nan)
+        if fit is not None and latched.any():
+            row = int(np.flatnonzero(latched)[0])
+            shift[row] = self._update_clear(g, z_mm, fit, row, seen[row])
+
+        position, velocity, std = result.position_mm, result.velocity_mm_s, result.std_mm
+        pose = None
+        if fit is not None:
+            pose = PoseEstimate(fit.rotation, fit.translation_mm, fit.fre_mm, trusted)
+            rebuild = untrusted & ~((status == FiducialStatus.REJECTED) & ~latched)
+            if rebuild.any():
+                position, velocity, std = position.copy(), velocity.copy(), std.copy()
+                placed = map_geometry(fit, g)
+                position[rebuild] = placed[rebuild]
+                # The array is rigid: its trusted fiducials' mean velocity and their
+                # largest 1-σ stand in for a fiducial that has no filter of its own.
+                velocity[rebuild] = result.velocity_mm_s[trusted].mean(axis=0)
+                std[rebuild] = np.hypot(result.std_mm[trusted].max(axis=0), fit.fre_mm)
+                status = status.copy()
+                status[rebuild] = FiducialStatus.RECONSTRUCTED
         return TrackResult(
-            position_mm=result.position_mm,
-            velocity_mm_s=result.velocity_mm_s,
-            std_mm=result.std_mm,
+            position_mm=position,
+            velocity_mm_s=velocity,
+            std_mm=std,
             nis=result.nis,
             status=status,
+            occluded=latched,
+            occlusion_shift_mm=np.where(latched, shift, np.nan),
+            pose=pose,
+            geometry_alarm=self._geometry_alarm(settings, fit),
+            moving=moving,
         )
+
+    def _update_clear(
+        self, g: FloatArray, z_mm: FloatArray, fit: RigidFit, row: int, seen: bool
+    ) -> float:
+        """Feed the latched fiducial's residual against the others' pose; its shift, mm."""
+        leave_out = np.full((self.n, 3), np.nan)
+        if seen:
+            leave_out[row] = z_mm[row] - (fit.rotation @ g[row] + fit.translation_mm)
+        self._clear.push(leave_out)
+        mean = self._clear.mean()[row]
+        count = float(self._clear.count[row])
+        if count == 0:
+            return float("nan")
+        level = count * float(np.sum((mean / self._sigma) ** 2))
+        if count >= self._clear.window // 2:
+            self._latch.update_clear(row, level)
+        return float(np.linalg.norm(mean))
+
+    def _push_detection(
+        self, g: FloatArray, z_mm: FloatArray, result: StepResult, seen: BoolArray
+    ) -> None:
+        """Feed this frame's raw-fit residuals and innovations into the test windows."""
+        residual = np.full((self.n, 3), np.nan)
+        if self._deletion is not None and seen.all():
+            fit = rigid_fit(g, z_mm)
+            if fit is not None:
+                # Whitened per tracker axis, then into the array frame (row vectors: r·R).
+                raw_residual = z_mm - map_geometry(fit, g)
+                residual = (raw_residual / self._sigma) @ fit.rotation
+        self._detect.push(residual)
+        self._innov.push(result.innovation_mm / np.sqrt(result.innovation_var_mm2))
+
+    def _candidate(self, moving: bool) -> tuple[int | None, float]:
+        """The fiducial that best explains the windowed residuals, and its statistic.
+
+        Geometry first (the deletion test; near-ties go to the fiducial whose own
+        innovations jumped). On a still array the innovation test may also name a
+        fiducial on its own, which is how shifts the fit cannot see (along a coplanar
+        array's normal) are caught; it is ignored while moving, where model lag and
+        motion onsets also move innovations, and unless every other fiducial is quiet.
+        """
+        assert self.geometry is not None
+        jump = np.nan_to_num(
+            innovation_step_statistic(self._innov.mean(), self._innov.count), nan=0.0
+        )
+        best: int | None = None
+        best_level = 0.0
+        count = self._detect.count
+        if self._deletion is not None and count.min() >= self._detect.window // 2:
+            d, _ = self._deletion.statistics(self._detect.mean())
+            level = d * count  # the window mean of whitened residuals has variance 1/count
+            best = int(np.argmax(level))
+            ties = np.flatnonzero(level >= self.geometry.tie_ratio * level[best])
+            if ties.size > 1:
+                best = int(ties[np.argmax(jump[ties])])
+            best_level = float(level[best])
+        if not moving and self._innov.count.min() >= self._innov.window // 2:
+            loudest = int(np.argmax(jump))
+            others = np.delete(jump, loudest)
+            quiet = others.max(initial=0.0) < self.geometry.latch.off_level
+            if quiet and jump[loudest] > best_level:
+                best, best_level = loudest, float(jump[loudest])
+        return best, best_level
+
+    def _geometry_alarm(self, settings: GeometrySettings, fit: RigidFit | None) -> bool:
+        """FRE above ``fre_max_mm`` for ``fre_frames`` frames raises; as many below clear."""
+        if fit is not None:
+            over = fit.fre_mm > settings.fre_max_mm
+            self._fre_run = self._fre_run + 1 if over != self._alarm else 0
+            if self._fre_run >= settings.fre_frames:
+                self._alarm = over
+                self._fre_run = 0
+        return self._alarm

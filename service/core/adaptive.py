@@ -1,0 +1,164 @@
+"""The motion-adaptive filter: a still model and a moving model, one array-wide switch.
+
+Why two banks and a switch rather than one adaptive ``Q`` or a per-fiducial IMM:
+
+* The whole array moves rigidly, so "is it moving?" is one question per array, answered
+  from every fiducial's innovations at once (a trimmed mean, so one covered fiducial
+  cannot answer it alone). Each bank keeps every fiducial in one covariance group, so
+  both stay on the FilterBank's frozen-gain fast path.
+* The still model is exactly the paper's filter (``Q = q·I``), whose covariance after
+  seconds of stillness is tiny. Raising its ``Q`` when motion starts would need tens of
+  frames for ``P`` and the gain to grow while the lag keeps growing; the moving bank
+  (white jerk) has been tracking all along, so the switch costs nothing.
+* When the moving bank sees the array slow down, the still bank is restarted (the
+  paper's initialisation: ``x = [z, 0, 0]``, ``P = P0``) and the output returns to it
+  once it has settled (``settle_frames``) with innovations that say "still". A still bank
+  carried through motion would hold a velocity it cannot unlearn quickly.
+
+Units: NIS is dimensionless (3 dof per fiducial), speeds mm/s, frames are counts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .kalman import FilterBank, StepResult
+from .noise import ProcessNoise
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class SwitchSettings:
+    """Thresholds of the still/moving switch.
+
+    Attributes:
+        enter_nis: the still bank's smoothed trimmed-mean NIS above which the array is
+            moving (about 2.3 on average when still; a common lag of ~0.3 mm gives ~6).
+        smoothing: EWMA weight of the newest frame in that statistic, (0, 1].
+        still_speed_mm_s: the moving bank's median fiducial speed below which the
+            array may be still again, mm/s.
+        still_frames: frames the speed must stay below that before the still bank restarts.
+        settle_frames: frames the restarted still bank runs before it is used.
+    """
+
+    enter_nis: float = 6.0
+    smoothing: float = 0.3
+    still_speed_mm_s: float = 5.0
+    still_frames: int = 20
+    settle_frames: int = 60
+
+
+def trimmed_mean_nis(nis: FloatArray) -> float:
+    """Mean NIS of the updated fiducials without the largest one (NaN entries ignored).
+
+    Dropping the largest keeps one shifted or spiking fiducial from looking like motion.
+    Returns NaN when no fiducial was updated.
+    """
+    finite = nis[np.isfinite(nis)]
+    if finite.shape[0] == 0:
+        return float("nan")
+    if finite.shape[0] >= 3:
+        return float((finite.sum() - finite.max()) / (finite.shape[0] - 1))
+    return float(finite.mean())
+
+
+class Prior(NamedTuple):
+    """One bank's prediction for the coming frame, per fiducial.
+
+    Attributes:
+        position_mm: ``H·A·x``, (N, 3); NaN for uninitialised filters.
+        var_mm2: innovation variance ``S = H·P⁻·Hᵀ + R`` per axis, (N, 3).
+    """
+
+    position_mm: FloatArray
+    var_mm2: FloatArray
+
+
+def predict(bank: FilterBank, dt_s: float) -> Prior:
+    """What ``bank`` expects to measure after ``dt_s`` seconds (no state is changed)."""
+    h = np.array([1.0, dt_s, 0.5 * dt_s * dt_s])  # H·A, the first row of A
+    # p⁻ = H A x
+    position = bank.x @ h
+    var = np.full((bank.n, 3), np.nan)
+    live = bank.initialised
+    if live.any():
+        q00 = float(bank.noise.q_block(dt_s)[0, 0])
+        # S = H A P Aᵀ Hᵀ + H Q Hᵀ + R, per group and axis
+        s_group = np.einsum("i,gaij,j->ga", h, bank.pg, h) + q00 + bank.r_mm2
+        var[live] = s_group[bank.group[live]]
+    return Prior(position, var)
+
+
+class MotionAdaptiveFilter:
+    """Two filter banks over the same measurements and a still/moving switch.
+
+    Args:
+        n: fiducials in the array.
+        still_noise: the still model (the paper's ``Q``).
+        moving_noise: the moving model (white jerk).
+        r_mm2: measurement variance per axis, mm², (3,).
+        p0_diag: initial covariance diagonal of ``[p, v, a]``.
+        settings: switch thresholds.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        still_noise: ProcessNoise,
+        moving_noise: ProcessNoise,
+        r_mm2: tuple[float, float, float],
+        p0_diag: tuple[float, float, float],
+        settings: SwitchSettings,
+    ) -> None:
+        self.still = FilterBank(n, still_noise, r_mm2, p0_diag)
+        self.moving_bank = FilterBank(n, moving_noise, r_mm2, p0_diag)
+        self.settings = settings
+        self.moving = False
+        self.motion_stat = float("nan")
+        self._slow_frames = 0
+        self._settled = settings.settle_frames  # the still bank starts with the stream
+
+    @property
+    def output_bank(self) -> FilterBank:
+        """The bank whose estimates are published this frame."""
+        return self.moving_bank if self.moving else self.still
+
+    def reset(self, rows: BoolArray) -> None:
+        """Drop the filters of ``rows`` in both banks."""
+        self.still.reset(rows)
+        self.moving_bank.reset(rows)
+
+    def step(self, z_mm: FloatArray, dt_s: float) -> StepResult:
+        """Step both banks on ``z_mm`` (N, 3) and return the output bank's result."""
+        still = self.still.step(z_mm, dt_s)
+        moving = self.moving_bank.step(z_mm, dt_s)
+        s = self.settings
+        frame_stat = trimmed_mean_nis(still.nis)
+        if np.isfinite(frame_stat):
+            if np.isfinite(self.motion_stat):
+                self.motion_stat += s.smoothing * (frame_stat - self.motion_stat)
+            else:
+                self.motion_stat = frame_stat
+        self._settled += 1
+        if self.motion_stat > s.enter_nis and self._settled >= s.settle_frames // 2:
+            # The still bank lags: it is motion (or a restarted bank caught it moving).
+            self.moving = True
+            self._slow_frames = 0
+            self._settled = -(10**9)  # must be restarted before it is trusted again
+        elif self.moving:
+            speed = np.linalg.norm(moving.velocity_mm_s, axis=1)
+            median_speed = float(np.median(speed[np.isfinite(speed)])) if speed.size else 0.0
+            self._slow_frames = self._slow_frames + 1 if median_speed < s.still_speed_mm_s else 0
+            if self._settled < 0 and self._slow_frames >= s.still_frames:
+                self.still.reset(np.ones(self.still.n, dtype=bool))
+                self.motion_stat = float("nan")
+                self._settled = 0
+            elif self._settled >= s.settle_frames:
+                self.moving = False
+        return moving if self.moving else still

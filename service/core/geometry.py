@@ -1,0 +1,163 @@
+"""Rigid geometry of a surgical array: pose fit, FRE, leave-one-out and reconstruction.
+
+Conventions: ``geometry_mm`` (N, 3) holds the fiducials in the array's own frame and
+``points_mm`` (N, 3) the same fiducials in the tracker frame; a pose ``(R, t)`` maps the
+first onto the second, ``p = R·g + t``. Every function takes a boolean ``mask`` (N,) of
+the rows to use, so callers keep one row order for the whole array.
+
+What leave-one-out can tell, and what it cannot (see ``docs/robustness.md``): a rigid
+fit absorbs any shift of a point that a small rotation and translation of the whole set
+can explain. For a *coplanar* array (the paper's), out-of-plane displacements and rigid
+out-of-plane motions (``t_z``, tilts) are both affine functions over the plane, so of
+the ``N`` out-of-plane coordinates only ``N − 3`` are checked by geometry: with four
+fiducials, one number, and that number is the *same* whichever fiducial is blamed. A
+shift along the array's normal is therefore visible to the fit (weakly, in proportion
+to the fiducial's out-of-plane ``1 − leverage``) but can never be *named* by geometry;
+the filter's innovations (a jump of one fiducial against its own history) must do it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+#: A point set whose second singular value is below this fraction of its first is
+#: treated as collinear: the rotation about the line through it is not determined.
+COLLINEAR_RTOL = 1e-6
+
+
+class RigidFit(NamedTuple):
+    """``p ≈ rotation · g + translation_mm`` over the fitted rows.
+
+    Attributes:
+        rotation: proper rotation (det = +1), (3, 3).
+        translation_mm: (3,), mm.
+        fre_mm: RMS distance between the fitted points and the mapped geometry, mm.
+    """
+
+    rotation: FloatArray
+    translation_mm: FloatArray
+    fre_mm: float
+
+
+def rigid_fit(geometry_mm: FloatArray, points_mm: FloatArray) -> RigidFit | None:
+    """Least-squares rigid fit (Kabsch/Umeyama without scale) of ``geometry_mm`` to ``points_mm``.
+
+    Both are (M, 3), rows paired. Returns None for fewer than three points or a
+    (near-)collinear geometry, whose rotation about its own line is undetermined.
+    """
+    m = geometry_mm.shape[0]
+    if m < 3:
+        return None
+    g_mean = geometry_mm.mean(axis=0)
+    p_mean = points_mm.mean(axis=0)
+    g0 = geometry_mm - g_mean
+    p0 = points_mm - p_mean
+    shape = np.linalg.svd(g0, compute_uv=False)
+    if shape[1] <= COLLINEAR_RTOL * shape[0]:
+        return None
+    # Cross-covariance H = Σ g0ᵢ p0ᵢᵀ; with H = U S Vᵀ the best rotation is V D Uᵀ.
+    u, _, vt = np.linalg.svd(g0.T @ p0)
+    # D = diag(1, 1, det(V Uᵀ)) keeps a proper rotation: without it a noisy or planar
+    # set can be "fitted" by a reflection, which no rigid array can do.
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    rotation = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    translation = p_mean - rotation @ g_mean
+    residual = points_mm - (geometry_mm @ rotation.T + translation)
+    fre = float(np.sqrt((residual * residual).sum() / m))
+    return RigidFit(rotation, translation, fre)
+
+
+def rigid_fit_masked(
+    geometry_mm: FloatArray, points_mm: FloatArray, mask: BoolArray
+) -> RigidFit | None:
+    """``rigid_fit`` over the rows where ``mask`` is True (NaN rows must be masked out)."""
+    return rigid_fit(geometry_mm[mask], points_mm[mask])
+
+
+def map_geometry(fit: RigidFit, geometry_mm: FloatArray) -> FloatArray:
+    """Where the fitted pose puts every fiducial of ``geometry_mm``, (N, 3) mm.
+
+    This is the reconstruction of a fiducial that is hidden or untrusted.
+    """
+    placed: FloatArray = geometry_mm @ fit.rotation.T + fit.translation_mm
+    return placed
+
+
+def leave_one_out_residuals(
+    geometry_mm: FloatArray, points_mm: FloatArray, mask: BoolArray
+) -> FloatArray:
+    """Residual ``pᵢ − (R₋ᵢ gᵢ + t₋ᵢ)`` of each masked fiducial against the fit of the others.
+
+    Returns (N, 3) mm; NaN for rows outside ``mask`` and wherever the others cannot be
+    fitted (fewer than three, or collinear).
+    """
+    out = np.full(points_mm.shape, np.nan)
+    for i in np.flatnonzero(mask):
+        others = mask.copy()
+        others[i] = False
+        fit = rigid_fit_masked(geometry_mm, points_mm, others)
+        if fit is not None:
+            out[i] = points_mm[i] - (fit.rotation @ geometry_mm[i] + fit.translation_mm)
+    return out
+
+
+class DeletionTest(NamedTuple):
+    """Linearised single-outlier test of a rigid fit, precomputed for one set of rows.
+
+    Near a fit, the residuals of the array-frame points are ``r = (I − Hat)·z`` with the
+    hat matrix of the six-parameter rigid motion (translation and small rotation). The
+    statistic for "fiducial ``j`` alone is shifted" is the drop in residual sum of
+    squares when ``j`` gets its own offset: ``dⱼ = rⱼᵀ (I − Hatⱼⱼ)⁺ rⱼ`` (mm²), the
+    classic deletion (studentised) residual. Divided by the noise variance it is
+    χ²-distributed with ``rank(I − Hatⱼⱼ)`` degrees of freedom under no shift.
+
+    Attributes:
+        rows: the fiducial rows the test covers, (M,).
+        inv_blocks: ``(I − Hatⱼⱼ)⁺`` per covered row, (M, 3, 3); it also maps ``rⱼ`` to
+            the least-squares shift of ``j`` (under that hypothesis ``rⱼ = (I − Hatⱼⱼ)·b``).
+    """
+
+    rows: NDArray[np.intp]
+    inv_blocks: FloatArray
+
+    @staticmethod
+    def build(geometry_mm: FloatArray, mask: BoolArray) -> DeletionTest | None:
+        """The test for the rows of ``mask`` (needs ≥ 4 non-collinear rows to say anything)."""
+        rows = np.flatnonzero(mask)
+        m = rows.shape[0]
+        if m < 4:
+            return None
+        g = geometry_mm[rows] - geometry_mm[rows].mean(axis=0)
+        if np.linalg.svd(g, compute_uv=False)[1] <= COLLINEAR_RTOL * float(np.abs(g).max()):
+            return None
+        # Small rigid motion of point k: δp = τ + ω × gₖ = [I | −[gₖ]×] · [τ; ω]
+        design = np.zeros((3 * m, 6))
+        for k in range(m):
+            gx, gy, gz = g[k]
+            design[3 * k : 3 * k + 3, :3] = np.eye(3)
+            design[3 * k : 3 * k + 3, 3:] = -np.array([[0, -gz, gy], [gz, 0, -gx], [-gy, gx, 0]])
+        hat = design @ np.linalg.pinv(design)
+        resid_op = np.eye(3 * m) - hat
+        inv_blocks = np.empty((m, 3, 3))
+        for k in range(m):
+            block = resid_op[3 * k : 3 * k + 3, 3 * k : 3 * k + 3]
+            # pinv, not inv: for a coplanar array a block can be singular (no check at all).
+            inv_blocks[k] = np.linalg.pinv(block, rcond=1e-9, hermitian=True)
+        return DeletionTest(rows, inv_blocks)
+
+    def statistics(self, residual_array_mm: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Per covered row: the deletion statistic ``dⱼ`` (mm²) and the implied shift (mm).
+
+        ``residual_array_mm`` holds the full-fit residuals of the covered rows expressed
+        in the array frame (``Rᵀ·(p − R g − t)``), shape (M, 3). The shift is returned in
+        the array frame too, (M, 3).
+        """
+        shift = np.einsum("kij,kj->ki", self.inv_blocks, residual_array_mm)
+        d = np.einsum("ki,ki->k", residual_array_mm, shift)
+        return d, shift

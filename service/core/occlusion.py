@@ -1,0 +1,164 @@
+"""Detectors for a covered fiducial: spike gate, windowed step tests, hysteresis.
+
+Three pure pieces, each tested on its own:
+
+* ``nis_gate``: a single-frame spike (a cover being put on or taken off) is a huge
+  innovation on one fiducial while the others agree with their predictions. It is
+  rejected (the filter predicts only) unless too many fiducials jump together, which
+  is the array moving, not a spike, or the same fiducial has already been rejected
+  ``max_consecutive`` times, which is a step, left to the step tests.
+* ``WindowMean``: the mean of the last ``W`` frames of a per-fiducial 3-vector, with
+  missing frames skipped. A step of size ``b`` under white noise ``σ`` has, after ``W``
+  frames, a window mean whose squared Mahalanobis length is ``W·b²/σ²`` (non-central
+  χ², 3 dof): the optimal fixed-window test for a step of unknown direction.
+* ``OcclusionLatch``: hysteresis per fiducial. Raise after ``confirm_frames``
+  consecutive frames above ``on_level`` (only one fiducial at a time: the statistics of
+  a 4-fiducial array cannot tell two covered fiducials apart); clear after
+  ``clear_frames`` consecutive frames below ``off_level``.
+
+Innovation statistics (``innovation_step_statistic``) and the rigid-fit deletion
+statistic (``geometry.DeletionTest``) feed the latch; ``tracker.ArrayTracker`` combines
+them. All statistics are dimensionless (normalised by the noise variance).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
+
+
+def nis_gate(
+    nis: FloatArray,
+    gate: float,
+    rejected_run: IntArray,
+    max_consecutive: int,
+) -> BoolArray:
+    """Which fiducials' measurements to reject this frame, (N,).
+
+    Args:
+        nis: predicted NIS ``yᵀS⁻¹y`` of this frame's measurement per fiducial, NaN where
+            there is none, (N,).
+        gate: reject above this (χ², 3 dof; 30 is exceeded by chance once in ~10⁶).
+        rejected_run: consecutive frames each fiducial has already been rejected, (N,).
+        max_consecutive: never reject a fiducial more often than this in a row.
+
+    Only a minority may be rejected: if more than ``(n_seen − 1) // 2`` fiducials exceed
+    the gate together, the array itself moved unexpectedly and every measurement is kept.
+    """
+    over = np.isfinite(nis) & (nis > gate) & (rejected_run < max_consecutive)
+    n_seen = int(np.isfinite(nis).sum())
+    if int(over.sum()) > max(1, (n_seen - 1) // 2):
+        return np.zeros_like(over)
+    return over
+
+
+class WindowMean:
+    """Sliding mean over the last ``window`` frames of an (N, 3) signal; NaN rows skipped.
+
+    Args:
+        n: rows (fiducials).
+        window: frames in the window, ≥ 1.
+    """
+
+    def __init__(self, n: int, window: int) -> None:
+        self.window = window
+        self._values = np.zeros((window, n, 3))
+        self._seen = np.zeros((window, n))
+        self._sum = np.zeros((n, 3))
+        self._count = np.zeros(n)
+        self._k = 0
+
+    def push(self, values: FloatArray) -> None:
+        """Add one frame, (N, 3); rows with NaN count as not seen."""
+        slot = self._k % self.window
+        seen: BoolArray = np.asarray(np.isfinite(values).all(axis=1))
+        clean = np.where(seen[:, None], values, 0.0)
+        # Running sums: add the new frame, drop the one that falls out of the window.
+        self._sum += clean - self._values[slot]
+        self._count += seen - self._seen[slot]
+        self._values[slot] = clean
+        self._seen[slot] = seen
+        self._k += 1
+
+    def clear(self, rows: BoolArray) -> None:
+        """Forget the history of ``rows``."""
+        self._values[:, rows, :] = 0.0
+        self._seen[:, rows] = 0.0
+        self._sum[rows] = 0.0
+        self._count[rows] = 0.0
+
+    @property
+    def count(self) -> FloatArray:
+        """Frames currently in each row's window, (N,)."""
+        return self._count
+
+    def mean(self) -> FloatArray:
+        """The window mean per row, (N, 3); NaN for rows with no frame in the window."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean: FloatArray = self._sum / self._count[:, None]
+        return mean
+
+
+def innovation_step_statistic(mean_normalised: FloatArray, count: FloatArray) -> FloatArray:
+    """Windowed step statistic per fiducial: ``count · |ȳ/√S|²`` (χ², 3 dof when no step).
+
+    Args:
+        mean_normalised: window mean of the innovation divided per axis by ``√S``, (N, 3).
+        count: frames in each window, (N,).
+    """
+    stat: FloatArray = count * np.einsum("ni,ni->n", mean_normalised, mean_normalised)
+    return stat
+
+
+@dataclass(frozen=True)
+class LatchSettings:
+    """Hysteresis of the ``occluded`` decision (levels are χ²-like, dimensionless)."""
+
+    on_level: float = 40.0
+    off_level: float = 12.0
+    confirm_frames: int = 3
+    clear_frames: int = 5
+
+
+class OcclusionLatch:
+    """Per-fiducial raise/clear hysteresis; at most one fiducial latched at a time."""
+
+    def __init__(self, n: int, settings: LatchSettings) -> None:
+        self.settings = settings
+        self.latched = np.zeros(n, dtype=bool)
+        self._above = np.zeros(n, dtype=np.int64)
+        self._below = np.zeros(n, dtype=np.int64)
+
+    def update_raise(self, candidate: int | None, level: float) -> None:
+        """Feed this frame's strongest candidate (row or None) and its statistic."""
+        s = self.settings
+        hit = np.zeros_like(self.latched)
+        if candidate is not None and level > s.on_level:
+            hit[candidate] = True
+        self._above = np.where(hit, self._above + 1, 0)
+        if not self.latched.any():
+            ready = np.flatnonzero(self._above >= s.confirm_frames)
+            if ready.size:
+                self.latched[ready[0]] = True
+                self._below[:] = 0
+
+    def update_clear(self, row: int, level: float) -> None:
+        """Feed the latched row's own statistic; it clears after enough quiet frames."""
+        s = self.settings
+        self._below[row] = self._below[row] + 1 if level < s.off_level else 0
+        if self._below[row] >= s.clear_frames:
+            self.latched[row] = False
+            self._above[:] = 0
+            self._below[row] = 0
+
+    def drop(self, rows: BoolArray) -> None:
+        """Forget ``rows`` (their filter was reset)."""
+        self.latched[rows] = False
+        self._above[rows] = 0
+        self._below[rows] = 0
