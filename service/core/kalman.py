@@ -94,6 +94,7 @@ class FilterBank:
         if n < 0:
             raise ValueError("n must be non-negative")
         self.n = n
+        self._z_shape = (n, 3)
         self.noise = noise
         self.r_mm2 = np.asarray(r_mm2, dtype=np.float64).reshape(3)
         self.p0 = np.diag(np.asarray(p0_diag, dtype=np.float64).reshape(3))
@@ -145,7 +146,14 @@ class FilterBank:
                 predicts only. A row of an uninitialised filter starts it.
             dt_s: time since the previous step, seconds, > 0.
         """
-        if z_mm.shape != (self.n, 3):
+        gain = self._steady
+        # The common case first, with as few checks as are needed: a frozen gain exists
+        # only for the cached dt, which was validated when it was cached.
+        if gain is not None and dt_s == self._dt_cached and z_mm.shape == self._z_shape:
+            steady = self._step_steady(z_mm, gain)
+            if steady is not None:
+                return steady
+        if z_mm.shape != self._z_shape:
             raise ValueError(f"z_mm must have shape ({self.n}, 3), got {z_mm.shape}")
         if not dt_s > 0.0:
             raise ValueError("dt_s must be positive")
@@ -154,10 +162,6 @@ class FilterBank:
             self._q = self.noise.q_block(dt_s)
             self._dt_cached = dt_s
             self._steady = None
-        if self._steady is not None:
-            steady = self._step_steady(z_mm, self._steady)
-            if steady is not None:
-                return steady
         pg_before = self.pg
         result = self._step_general(z_mm)
         every_row_updated = self._all_live and bool(result.updated.all())
@@ -187,21 +191,26 @@ class FilterBank:
             return None
         # The product is the next buffer; earlier results keep their own arrays.
         self._w = out
+        # Positional: keyword construction of a NamedTuple costs ~0.4 µs, a tenth of
+        # this whole step at N = 4.
         return StepResult(
-            position_mm=out[:, 0:9:3],
-            velocity_mm_s=out[:, 1:9:3],
-            std_mm=gain.std_rows,
-            innovation_mm=y,
-            innovation_var_mm2=gain.s_rows,
-            nis=nis,
-            updated=gain.all_true,
-            initialised=gain.all_false,
+            out[:, 0:9:3],  # position_mm
+            out[:, 1:9:3],  # velocity_mm_s
+            gain.std_rows,  # std_mm
+            y,  # innovation_mm
+            gain.s_rows,  # innovation_var_mm2
+            nis,
+            gain.all_true,  # updated
+            gain.all_false,  # initialised
         )
 
     # -- any other step: missing fiducials, restarts, a new dt ---------------------------
 
     def _step_general(self, z_mm: FloatArray) -> StepResult:
         n, a, q = self.n, self._a, self._q
+        # The last steady result handed out views of this buffer; updating it in place
+        # would rewrite that result under its holder's feet.
+        self._w = self._w.copy()
         # x⁻_k = A x_{k-1}   (per axis; uninitialised rows stay NaN)
         self.x[...] = self.x @ a.T
         # P⁻_k = A P_{k-1} Aᵀ + Q

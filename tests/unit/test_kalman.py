@@ -1,0 +1,437 @@
+"""The filter bank is the paper's filter: against a plain 9×9 filter, filterpy, and by hand.
+
+The long randomized runs exercise every path of ``FilterBank``: the general step
+(missing fiducials, restarts, changing dt, covariance groups splitting), group merging,
+and the frozen-gain steady step with its fallback. Each run asserts that those paths
+were taken, so a change that silently bypasses one cannot pass on the others.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+from numpy.typing import NDArray
+
+from kf_service.core import FilterBank, PaperNoise, ProcessNoise, WhiteJerkNoise
+from kf_service.core.noise import transition_block
+from kf_service.core.textbook import H, TextbookFilter, process_noise_9, transition_9
+
+FloatArray = NDArray[np.float64]
+
+R_MM2 = (0.15**2, 0.15**2, 0.21**2)
+P0_DIAG = (1.0, 2.0, 5.0)  # not the identity, so a P0 mix-up cannot hide
+TOLERANCE = 1e-9
+
+
+# -- random sessions ---------------------------------------------------------------------
+
+
+@dataclass
+class Session:
+    """A random recording: measurements with gaps, frame intervals and restarts."""
+
+    z_mm: FloatArray  # (T, N, 3), NaN rows = not seen
+    dt_s: FloatArray  # (T,)
+    resets: dict[int, list[int]] = field(default_factory=dict)  # frame -> rows reset before it
+
+
+def random_session(
+    seed: int, n: int, n_frames: int, dt_s: float, chaos: int, event_gap: int
+) -> Session:
+    """Smooth random motion plus the paper's noise, with trouble in three places.
+
+    Frames ``[0, chaos)``: each fiducial missing 15 % of the time, staggered first
+    sightings, whole-frame gaps, restarts of random rows and a random dt per frame.
+    Then a calm stretch (constant dt, all seen) long enough for the covariance groups to
+    merge and the gain to freeze, broken at three late frames ``event_gap`` apart (one
+    fiducial missing, two others missing, a single longer frame interval), each of
+    which throws the bank out of its steady step.
+    """
+    rng = np.random.default_rng(seed)
+    dts = np.full(n_frames, dt_s)
+    dts[:chaos] = dt_s * rng.choice([0.5, 1.0, 1.5, 2.0], size=chaos)
+    late = [n_frames - 3 * event_gap, n_frames - 2 * event_gap, n_frames - event_gap]
+    dts[late[2]] = 1.7 * dt_s
+    t = np.cumsum(dts)[:, None, None]
+    start = rng.uniform(-200.0, 200.0, size=(n, 3)) + np.array([0.0, 0.0, 1200.0])
+    velocity = rng.normal(0.0, 20.0, size=(n, 3))
+    amplitude = rng.uniform(0.0, 5.0, size=(n, 3))
+    truth = start + velocity * t + amplitude * np.sin(2.0 * np.pi * 0.5 * t)
+    z = truth + rng.normal(size=truth.shape) * np.sqrt(R_MM2)
+
+    missing = np.zeros((n_frames, n), dtype=bool)
+    missing[:chaos] = rng.random((chaos, n)) < 0.15
+    for row in range(n):
+        missing[: rng.integers(0, 20), row] = True  # first sightings on different frames
+    missing[rng.integers(20, chaos, size=3)] = True  # whole-frame gaps
+    missing[late[0], 0] = True
+    missing[late[1], 1:3] = True
+    z[missing] = np.nan
+    resets = {int(k): sorted(rng.choice(n, size=2, replace=False).tolist()) for k in (60, 150)}
+    return Session(z_mm=z, dt_s=dts, resets=resets)
+
+
+def covariance_9(bank: FilterBank, i: int) -> FloatArray:
+    """Row ``i``'s covariance as the paper's 9×9 matrix (block-diagonal per axis)."""
+    p = np.zeros((9, 9))
+    for axis, block in enumerate(bank.pg[bank.group[i]]):
+        p[3 * axis : 3 * axis + 3, 3 * axis : 3 * axis + 3] = block
+    return p
+
+
+class PathCounter:
+    """Counts the bank's steady steps and group merges by wrapping its private methods."""
+
+    def __init__(self, bank: FilterBank) -> None:
+        self.steady_steps = 0
+        self.left_steady = 0
+        self.merges = 0
+        self.max_groups = 0
+        step, steady, merge = bank.step, bank._step_steady, bank._merge_groups
+
+        def counted_step(z: FloatArray, dt_s: float) -> object:
+            was_steady = bank._steady is not None
+            result = step(z, dt_s)
+            self.left_steady += was_steady and bank._steady is None
+            return result
+
+        def counted_steady(*args: object) -> object:
+            result = steady(*args)  # type: ignore[arg-type]
+            self.steady_steps += result is not None
+            return result
+
+        def counted_merge() -> None:
+            before = bank.pg.shape[0]
+            self.max_groups = max(self.max_groups, before)
+            merge()
+            self.merges += bank.pg.shape[0] < before
+
+        bank.step = counted_step  # type: ignore[method-assign,assignment]
+        bank._step_steady = counted_steady  # type: ignore[method-assign,assignment]
+        bank._merge_groups = counted_merge  # type: ignore[method-assign]
+
+
+def relative_error(a: FloatArray, b: FloatArray, floor: float = 1.0) -> float:
+    """max |a − b| over the scale of ``b`` (at least ``floor``)."""
+    return float(np.abs(a - b).max() / max(floor, float(np.abs(b).max())))
+
+
+def state_error(x_bank: FloatArray, x_ref: FloatArray) -> float:
+    """Worst relative error of positions, velocities and accelerations, each on its own
+    scale (so that a position of 1200 mm cannot hide an error in an acceleration)."""
+    bank, ref = x_bank.reshape(3, 3), x_ref.reshape(3, 3)  # axis × [p, v, a]
+    return max(relative_error(bank[:, j], ref[:, j]) for j in range(3))
+
+
+NOISES: dict[str, tuple[ProcessNoise, float, int, int]] = {
+    # model: (noise, base dt, frames, late event gap). The paper's Q takes ~1600 frames
+    # to freeze the gain (at 100 fps, faster than at 200) and ~1200 to refreeze after a
+    # disturbance, so its late events come in quick succession at the end; the
+    # white-jerk gain freezes within ~270 frames, so it refreezes after each event.
+    "paper": (PaperNoise(1e-3), 0.01, 2400, 50),
+    "white_jerk": (WhiteJerkNoise(1e4), 0.005, 1750, 350),
+}
+SEEDS = (1, 2, 3)
+
+
+def session_for(model: str, seed: int, n: int = 5) -> tuple[ProcessNoise, Session]:
+    noise, dt_s, n_frames, event_gap = NOISES[model]
+    return noise, random_session(seed, n, n_frames, dt_s, chaos=300, event_gap=event_gap)
+
+
+# -- bank vs the textbook 9×9 filter ------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", SEEDS, ids=lambda s: f"seed{s}")
+@pytest.mark.parametrize("model", sorted(NOISES))
+def test_bank_matches_textbook_filter(model: str, seed: int) -> None:
+    noise, session = session_for(model, seed)
+    n = session.z_mm.shape[1]
+    bank = FilterBank(n, noise, R_MM2, P0_DIAG)
+    paths = PathCounter(bank)
+    textbook = [TextbookFilter(noise, R_MM2, P0_DIAG) for _ in range(n)]
+    worst = dict.fromkeys(["x", "P", "position", "std", "nis", "innovation", "S"], 0.0)
+
+    for k, (z, dt) in enumerate(zip(session.z_mm, session.dt_s, strict=True)):
+        if k in session.resets:
+            bank.reset(np.array(session.resets[k]))
+            for row in session.resets[k]:
+                textbook[row].reset()
+        result = bank.step(z, float(dt))
+        for i, tb in enumerate(textbook):
+            tb.step(z[i], float(dt))
+            if tb.x is None or tb.P is None:
+                assert np.isnan(result.position_mm[i]).all() and not bank.initialised[i]
+                continue
+            assert result.updated[i] == np.isfinite(tb.nis)
+            worst["x"] = max(worst["x"], state_error(bank.x[i], tb.x))
+            worst["P"] = max(worst["P"], relative_error(covariance_9(bank, i), tb.P, 0.0))
+            worst["position"] = max(
+                worst["position"], relative_error(result.position_mm[i], tb.position_mm)
+            )
+            worst["std"] = max(worst["std"], relative_error(result.std_mm[i], tb.std_mm, 0.0))
+            if result.updated[i]:
+                worst["nis"] = max(worst["nis"], abs(result.nis[i] - tb.nis) / max(1, tb.nis))
+                worst["innovation"] = max(
+                    worst["innovation"], relative_error(result.innovation_mm[i], tb.y)
+                )
+                worst["S"] = max(
+                    worst["S"], relative_error(result.innovation_var_mm2[i], np.diag(tb.S), 0.0)
+                )
+            else:
+                assert np.isnan(result.nis[i]) and np.isnan(result.innovation_mm[i]).all()
+
+    print(f"worst relative errors: {worst}")
+    assert all(err <= TOLERANCE for err in worst.values()), worst
+    # Every path ran: groups split and merged, the gain froze, and fell back again.
+    assert paths.max_groups >= 3
+    assert paths.merges >= 1
+    assert paths.steady_steps >= 100
+    assert paths.left_steady >= (3 if model == "white_jerk" else 1)
+    if model == "white_jerk":
+        assert bank._steady is not None, "the gain should have refrozen after each event"
+
+
+# -- bank vs filterpy ----------------------------------------------------------------------
+
+
+class FilterpyFiducial:
+    """One fiducial as a filterpy user would write it: predict(), then update(z) if seen."""
+
+    def __init__(self, noise: ProcessNoise) -> None:
+        self.noise = noise
+        self.kf: KalmanFilter | None = None
+
+    def step(self, z: FloatArray, dt_s: float) -> None:
+        seen = bool(np.isfinite(z).all())
+        if self.kf is None:
+            if seen:
+                self.kf = KalmanFilter(dim_x=9, dim_z=3)
+                self.kf.x = (H.T @ z).reshape(9, 1)
+                self.kf.P = np.kron(np.eye(3), np.diag(P0_DIAG))
+                self.kf.H = H.copy()
+                self.kf.R = np.diag(R_MM2)
+            return
+        self.kf.F = transition_9(dt_s)
+        self.kf.Q = process_noise_9(self.noise, dt_s)
+        self.kf.predict()
+        if seen:
+            self.kf.update(z)
+
+
+@pytest.mark.parametrize("seed", SEEDS[:2], ids=lambda s: f"seed{s}")
+@pytest.mark.parametrize("model", sorted(NOISES))
+def test_bank_matches_filterpy(model: str, seed: int) -> None:
+    """filterpy 2.0's ``update`` uses the Joseph form ``(I−KH)P⁻(I−KH)ᵀ + KRKᵀ``.
+
+    With the optimal gain it equals the paper's ``(I−KH)P⁻`` in exact arithmetic; in
+    floating point the two differ by rounding only, which this test bounds.
+    """
+    noise, session = session_for(model, seed)
+    n = session.z_mm.shape[1]
+    bank = FilterBank(n, noise, R_MM2, P0_DIAG)
+    paths = PathCounter(bank)
+    reference = [FilterpyFiducial(noise) for _ in range(n)]
+    worst_x = worst_p = worst_nis = 0.0
+    for k, (z, dt) in enumerate(zip(session.z_mm, session.dt_s, strict=True)):
+        if k in session.resets:
+            bank.reset(np.array(session.resets[k]))
+            for row in session.resets[k]:
+                reference[row].kf = None
+        result = bank.step(z, float(dt))
+        for i, fp in enumerate(reference):
+            fp.step(z[i], float(dt))
+            if fp.kf is None:
+                continue
+            worst_x = max(worst_x, state_error(bank.x[i], fp.kf.x))
+            worst_p = max(worst_p, relative_error(covariance_9(bank, i), fp.kf.P, 0.0))
+            if result.updated[i]:
+                nis_fp = (fp.kf.y.T @ fp.kf.SI @ fp.kf.y).item()
+                worst_nis = max(worst_nis, abs(result.nis[i] - nis_fp) / max(1.0, nis_fp))
+    print(f"worst relative errors: x {worst_x:.1e}, P {worst_p:.1e}, NIS {worst_nis:.1e}")
+    assert max(worst_x, worst_p, worst_nis) <= TOLERANCE, (worst_x, worst_p, worst_nis)
+    assert paths.steady_steps >= 100 and paths.merges >= 1
+
+
+# -- noise models -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dt_s", [0.001, 0.005, 0.05, 1.0])
+def test_white_jerk_block_is_the_integral_of_phi_g_gt_phi_t(dt_s: float) -> None:
+    # Q = q_j ∫₀^dt Φ(τ) G Gᵀ Φ(τ)ᵀ dτ, G = [0, 0, 1]ᵀ. The integrand is a polynomial
+    # of degree 4 in τ, so 8-point Gauss–Legendre quadrature is exact to rounding.
+    q_j = 3.7e4
+    nodes, weights = np.polynomial.legendre.leggauss(8)
+    g = np.array([[0.0], [0.0], [1.0]])
+    integral = np.zeros((3, 3))
+    for node, weight in zip(nodes, weights, strict=True):
+        tau = 0.5 * dt_s * (node + 1.0)
+        phi = transition_block(tau)
+        integral += 0.5 * dt_s * weight * (phi @ g @ g.T @ phi.T)
+    q = WhiteJerkNoise(q_j).q_block(dt_s)
+    np.testing.assert_allclose(q, q_j * integral, rtol=1e-12, atol=0.0)
+    np.testing.assert_array_equal(q, q.T)
+    assert np.all(np.linalg.eigvalsh(q) > -1e-12 * np.abs(q).max())
+
+
+@pytest.mark.parametrize("dt_s", [0.001, 0.005, 0.5])
+def test_paper_noise_is_q_times_identity_for_any_dt(dt_s: float) -> None:
+    np.testing.assert_array_equal(PaperNoise(2.5e-6).q_block(dt_s), 2.5e-6 * np.eye(3))
+
+
+def test_transition_block_is_the_papers_constant_acceleration_model() -> None:
+    dt = 0.02
+    a = transition_block(dt)
+    np.testing.assert_array_equal(a, [[1.0, dt, dt * dt / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    # Two steps of dt are one of 2·dt: the model is a proper flow.
+    np.testing.assert_allclose(a @ a, transition_block(2 * dt), rtol=0, atol=1e-15)
+
+
+# -- the bank's behaviour by hand -------------------------------------------------------
+
+
+def paper_bank(n: int) -> FilterBank:
+    return FilterBank(n, PaperNoise(1e-6), R_MM2, P0_DIAG)
+
+
+def test_first_measurement_initialises_position_with_zero_rates_and_p0() -> None:
+    bank = paper_bank(2)
+    z = np.array([[1.0, 2.0, 3.0], [np.nan, np.nan, np.nan]])
+    result = bank.step(z, 0.005)
+    np.testing.assert_array_equal(bank.x[0], [[1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(covariance_9(bank, 0), np.kron(np.eye(3), np.diag(P0_DIAG)))
+    np.testing.assert_array_equal(result.position_mm[0], [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(result.velocity_mm_s[0], [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(result.std_mm[0], np.sqrt([P0_DIAG[0]] * 3))
+    assert result.initialised.tolist() == [True, False]
+    assert result.updated.tolist() == [False, False]
+    assert np.isnan(result.nis).all()
+    assert bank.initialised.tolist() == [True, False]
+
+
+def test_unseen_row_predicts_only() -> None:
+    bank = paper_bank(2)
+    bank.step(np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]), 0.005)
+    bank.step(np.array([[1.1, 2.1, 3.1], [4.1, 5.1, 6.1]]), 0.005)
+    x_before, p_before = bank.x[1].copy(), covariance_9(bank, 1)
+    z = np.array([[1.2, 2.2, 3.2], [np.nan, 5.2, 6.2]])  # one NaN coordinate: not seen
+    result = bank.step(z, 0.01)
+    a9 = transition_9(0.01)
+    # x⁻ = A x,  P⁻ = A P Aᵀ + Q
+    np.testing.assert_allclose(bank.x[1].reshape(9), a9 @ x_before.reshape(9), rtol=1e-15)
+    np.testing.assert_allclose(
+        covariance_9(bank, 1), a9 @ p_before @ a9.T + process_noise_9(bank.noise, 0.01), rtol=1e-14
+    )
+    assert result.updated.tolist() == [True, False]
+    assert np.isnan(result.nis[1]) and np.isnan(result.innovation_mm[1]).all()
+    assert np.isfinite(result.nis[0])
+    assert bank.pg.shape[0] == 2  # the two rows' histories now differ
+
+
+def test_infinite_coordinate_counts_as_not_seen() -> None:
+    bank = paper_bank(1)
+    bank.step(np.array([[1.0, 2.0, 3.0]]), 0.005)
+    result = bank.step(np.array([[np.inf, 2.0, 3.0]]), 0.005)
+    assert not result.updated[0]
+    assert np.isfinite(bank.x).all()
+
+
+def test_reset_rows_restart_at_their_next_measurement() -> None:
+    bank = paper_bank(3)
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        bank.step(rng.normal(size=(3, 3)), 0.005)
+    x_kept = bank.x[[0, 2]].copy()
+    bank.reset(np.array([1]))
+    assert bank.initialised.tolist() == [True, False, True]
+    assert np.isnan(bank.x[1]).all()
+    np.testing.assert_array_equal(bank.x[[0, 2]], x_kept)
+    z = rng.normal(size=(3, 3))
+    result = bank.step(z, 0.005)
+    assert result.initialised.tolist() == [False, True, False]
+    np.testing.assert_array_equal(result.position_mm[1], z[1])
+    np.testing.assert_array_equal(covariance_9(bank, 1), np.kron(np.eye(3), np.diag(P0_DIAG)))
+
+
+def test_never_seen_row_stays_nan_while_others_filter() -> None:
+    bank = paper_bank(2)
+    rng = np.random.default_rng(3)
+    for k in range(30):
+        z = rng.normal(size=(2, 3))
+        z[1] = np.nan
+        result = bank.step(z, 0.005)
+        for name in ("position_mm", "velocity_mm_s", "std_mm", "innovation_mm"):
+            assert np.isnan(getattr(result, name)[1]).all(), name
+        assert np.isnan(result.nis[1])
+        # Row 0 starts on frame 0 and is updated from frame 1 on.
+        assert np.isfinite(result.position_mm[0]).all() and np.isfinite(result.std_mm[0]).all()
+        assert np.isfinite(result.nis[0]) == (k > 0)
+    assert bank.initialised.tolist() == [True, False]
+
+
+def converged_bank(n: int = 3) -> tuple[FilterBank, np.random.Generator]:
+    bank = FilterBank(n, WhiteJerkNoise(1e4), R_MM2, P0_DIAG)
+    rng = np.random.default_rng(11)
+    for _ in range(400):
+        bank.step(rng.normal(size=(n, 3)), 0.005)
+    assert bank._steady is not None
+    return bank, rng
+
+
+def test_results_are_not_rewritten_by_later_steps() -> None:
+    # The steady step hands out views of its buffer; a later step, steady or not, must
+    # leave every earlier result as it was.
+    bank, rng = converged_bank()
+    results, copies = [], []
+    for k in range(6):
+        z = rng.normal(size=(3, 3))
+        if k == 3:
+            z[1] = np.nan  # forces the general step on a buffer the steady step shared
+        result = bank.step(z, 0.005)
+        results.append(result)
+        copies.append([np.array(f, copy=True) for f in result])
+    for result, saved in zip(results, copies, strict=True):
+        for got, want in zip(result, saved, strict=True):
+            np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("steady", [False, True], ids=["general", "steady"])
+def test_bad_shape_or_dt_is_rejected(steady: bool) -> None:
+    bank, _ = converged_bank() if steady else (paper_bank(3), None)
+    for bad_dt in (0.0, -0.005, float("nan")):
+        with pytest.raises(ValueError, match="dt_s"):
+            bank.step(np.zeros((3, 3)), bad_dt)
+    for shape in [(2, 3), (3, 2), (3,), (3, 3, 1)]:
+        with pytest.raises(ValueError, match="shape"):
+            bank.step(np.zeros(shape), 0.005)
+    with pytest.raises(ValueError, match="non-negative"):
+        FilterBank(-1, PaperNoise(1e-6), R_MM2)
+
+
+def test_set_noise_takes_effect_on_the_next_step() -> None:
+    bank, rng = converged_bank(2)
+    textbook = []
+    for i in range(2):
+        tb = TextbookFilter(bank.noise, R_MM2, P0_DIAG)
+        tb.x, tb.P = bank.x[i].reshape(9).copy(), covariance_9(bank, i)
+        textbook.append(tb)
+    new_noise = WhiteJerkNoise(2e5)
+    bank.set_noise(new_noise)
+    for tb in textbook:
+        tb.noise = new_noise
+    for _ in range(5):
+        z = rng.normal(size=(2, 3))
+        bank.step(z, 0.005)
+        for i, tb in enumerate(textbook):
+            tb.step(z[i], 0.005)
+            assert tb.x is not None and tb.P is not None
+            assert relative_error(covariance_9(bank, i), tb.P, 0.0) <= TOLERANCE
+            assert state_error(bank.x[i], tb.x) <= TOLERANCE
+
+
+def test_empty_bank_steps() -> None:
+    result = FilterBank(0, PaperNoise(1e-6), R_MM2).step(np.zeros((0, 3)), 0.005)
+    assert result.position_mm.shape == (0, 3) and result.nis.shape == (0,)
