@@ -23,7 +23,7 @@ from kf_service.wire import stream_key
 from .publish import Message, pace
 
 
-class RecordingError(Exception):
+class ReplayError(Exception):
     """The recording is missing, not SQLite, or has no usable ``frames`` table."""
 
 
@@ -31,20 +31,20 @@ def open_recording(path: Path) -> sqlite3.Connection:
     """``path`` opened read-only, checked to hold a ``frames`` table.
 
     Raises:
-        RecordingError: the file is missing, not a database, or lacks ``frames``.
+        ReplayError: the file is missing, not a database, or lacks ``frames``.
     """
     if not path.is_file():
-        raise RecordingError(f"{path}: no such file")
+        raise ReplayError(f"{path}: no such file")
     try:
         conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
         found = conn.execute(
             "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'frames'"
         ).fetchone()
     except sqlite3.DatabaseError as exc:
-        raise RecordingError(f"{path}: not a readable SQLite database: {exc}") from exc
+        raise ReplayError(f"{path}: not a readable SQLite database: {exc}") from exc
     if found is None:
         conn.close()
-        raise RecordingError(f"{path}: no 'frames' table (is this a kf-record recording?)")
+        raise ReplayError(f"{path}: no 'frames' table (is this a kf-record recording?)")
     return conn
 
 
@@ -85,7 +85,7 @@ def run_replay(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
     streams = ("raw", "truth") if args.truth else ("raw",)
     try:
         conn = open_recording(path)
-    except RecordingError as exc:
+    except ReplayError as exc:
         print(f"kf-sim: {exc}", file=sys.stderr)
         return 2
     try:

@@ -1,0 +1,95 @@
+"""kf-sim --demo end to end: it starts (or finds) a real kf-service and prints the table."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from kf_clients.sim.demo import DemoError, StartedService, wait_until_alive
+from kf_service.transport import Bus, BusSettings
+
+from ..conftest import free_port
+from .conftest import RunningService, command
+
+pytestmark = pytest.mark.integration
+
+
+def table_rows(stdout: str) -> list[tuple[float, float, float, float]]:
+    """``(raw, kf, paper raw, paper kf)`` MSE of every fiducial-axis row of the table."""
+    rows = []
+    for line in stdout.splitlines():
+        if re.match(r"fiducial \d, [XYZ] ", line):
+            numbers = [float(x) for x in line.split(",", 1)[1].split()[1:]]
+            rows.append((numbers[0], numbers[1], numbers[3], numbers[4]))
+    return rows
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_demo_starts_a_service_streams_the_paper_and_stops_it() -> None:
+    prefix = f"demo{free_port()}"  # no other service on the machine answers this prefix
+    done = subprocess.run(
+        [*command("kf-sim"), "--demo", "--speed", "4", "--prefix", prefix],
+        capture_output=True,
+        text=True,
+        timeout=45,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    out = done.stdout
+    started = re.search(r"started kf-service \(pid (\d+)\) on tcp/127\.0\.0\.1:\d+", out)
+    assert started, out
+    assert "metrics at http://127.0.0.1:" in out
+    assert "1000 frames sent, 1000 filtered frames back" in out
+    assert len(re.findall(r"raw RMS 0\.\d+ mm  filtered RMS 0\.\d+ mm", out)) >= 1
+    rows = table_rows(out)
+    assert len(rows) == 12
+    for raw, kf, paper_raw, paper_kf in rows:
+        assert 1e-2 < raw < 7e-2  # the paper's noise: (0.15, 0.15, 0.21) mm std
+        assert kf < raw / 10  # the filter works through the real daemon
+        assert (paper_raw, paper_kf) != (raw, kf)
+    assert "over 900 frames after the 100-frame burn-in" in out
+    assert "stopped kf-service (exit 0)" in out
+    assert not pid_alive(int(started.group(1)))
+
+
+def test_demo_uses_a_running_service(start_kf_service: Callable[..., RunningService]) -> None:
+    service = start_kf_service()
+    done = subprocess.run(
+        [*command("kf-sim"), "--demo", "--connect", service.endpoint, "--duration", "1",
+         "--speed", "4", "--tracker", "demo"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert f"using the running kf-service kf/service/{service.instance}" in done.stdout
+    assert "200 frames sent, 200 filtered frames back" in done.stdout
+    assert "over 100 frames after the 100-frame burn-in" in done.stdout
+    assert service.sample("kf_frames_received_total") == 200
+    assert service.proc.poll() is None  # the demo leaves a service it did not start alone
+
+
+def test_a_service_that_dies_at_start_is_reported_with_its_stderr(tmp_path: Path) -> None:
+    log_path = tmp_path / "svc.log"
+    with log_path.open("wb") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", "import sys; sys.stderr.write('config: boom'); sys.exit(2)"],
+            stderr=log,
+        )
+    proc.wait(timeout=10)
+    service = StartedService(proc, "tcp/127.0.0.1:1", "http://127.0.0.1:1/metrics", "x", log_path)
+    with Bus(BusSettings(multicast_scouting=False)) as bus, pytest.raises(DemoError) as exc:
+        wait_until_alive(bus, service, "kf")
+    assert "exited with 2" in str(exc.value) and "config: boom" in str(exc.value)
