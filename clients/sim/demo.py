@@ -133,6 +133,9 @@ def started_service(prefix: str, workdir: Path) -> Iterator[StartedService]:
              "--metrics-port", str(metrics_port), "--instance", instance],
             stdout=subprocess.DEVNULL,
             stderr=log_file,
+            # Its own session: a Ctrl-C in the terminal reaches the demo only, which then
+            # prints its table while the service still answers, and stops it itself.
+            start_new_session=True,
         )  # fmt: skip
     service = StartedService(
         proc,
@@ -318,7 +321,8 @@ def stream(bus: Bus, args: argparse.Namespace, stop: Callable[[], bool]) -> int:
     while collector.received < sent and time.monotonic() < deadline:
         time.sleep(0.01)
     live.print_line(round(report.last_offset_s * args.rate) + 1 if sent else 0)
-    print(f"\nkf-sim demo: {sent} frames sent, {collector.received} filtered frames back")
+    early = " (stopped early by signal)" if report.stopped else ""
+    print(f"\nkf-sim demo: {sent} frames sent, {collector.received} filtered frames back{early}")
     for alert in collector.alerts:
         print(f"  alert: {alert}")
     if collector.undecodable:

@@ -52,12 +52,12 @@ class Listener:
     heard: Heard
 
 
-def listening() -> Iterator[Listener]:
-    """A Zenoh peer listening on a free loopback port, subscribed to ``**``."""
+def listening(key_expr: str = "**") -> Iterator[Listener]:
+    """A Zenoh peer listening on a free loopback port, subscribed to ``key_expr``."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     heard = Heard()
     with Bus(BusSettings(listen=(endpoint,), multicast_scouting=False)) as bus:
-        bus.subscribe("**", heard.on_message)
+        bus.subscribe(key_expr, heard.on_message)
         yield Listener(endpoint, heard)
 
 

@@ -2,22 +2,24 @@
 
 from __future__ import annotations
 
+import contextlib
 import random
 import sqlite3
 import subprocess
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
 from kf_clients.recording import open_for_writing
 from kf_clients.sim.publish import raw_frame
 from kf_clients.sim.replay import ReplayError, open_recording
-from kf_service.wire import encode
+from kf_service.wire import FILTERED_DECODER, RAW_DECODER, FilteredFrame, encode
 
-from .conftest import command, wait_until
-from .test_sim_cli import Listener, listening
+from .conftest import RunningService, command, wait_until
+from .test_sim_cli import Heard, Listener, listening
 
 pytestmark = pytest.mark.integration
 
@@ -149,3 +151,60 @@ def test_open_recording_is_read_only(tmp_path: Path) -> None:
     conn.close()
     with pytest.raises(ReplayError):
         open_recording(tmp_path / "nope.db")
+
+
+def _without_publish_time(payload: bytes) -> FilteredFrame:
+    return msgspec.structs.replace(FILTERED_DECODER.decode(payload), t_pub_ns=0)
+
+
+def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
+    start_kf_service: Callable[..., RunningService], tmp_path: Path
+) -> None:
+    first = start_kf_service()
+    with contextlib.ExitStack() as stack:
+        # kf-sim talks to the service and, directly, to the test's raw recorder.
+        raw = stack.enter_context(contextlib.contextmanager(listening)("kf/raw/**"))
+        client = stack.enter_context(first.client())
+        filtered = Heard()
+        client.subscribe("kf/filtered/rec/**", filtered.on_message)
+        done = subprocess.run(
+            [*command("kf-sim"), "--connect", first.endpoint, "--connect", raw.endpoint,
+             "--scenario", "dropout", "--duration", "3", "--speed", "4", "--seed", "4",
+             "--tracker", "rec"],
+            capture_output=True, text=True, timeout=30,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        sent = int(first.sample("kf_frames_received_total"))
+        assert wait_until(lambda: filtered.count() == sent, timeout_s=5.0)
+        assert raw.heard.count() == sent
+        original = filtered.messages[:]
+        rows = [
+            ("raw", "rec", "array0", f.seq, f.t_ns, f.t_ns, p)
+            for _, p in raw.heard.messages
+            for f in [RAW_DECODER.decode(p)]
+        ] + [
+            ("filtered", "rec", "array0", f.seq, f.t_ns, f.t_pub_ns, p)
+            for _, p in original
+            for f in [FILTERED_DECODER.decode(p)]
+        ]
+    db = tmp_path / "recorded.db"
+    write_db(db, rows)
+
+    second = start_kf_service()
+    with second.client() as client:
+        heard = Heard()
+        client.subscribe("kf/filtered/rec/**", heard.on_message)
+        done = subprocess.run(
+            [*command("kf-sim"), "--connect", second.endpoint, "--replay", str(db),
+             "--speed", "0"],
+            capture_output=True, text=True, timeout=30,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        assert wait_until(lambda: heard.count() == len(original), timeout_s=5.0)
+        replayed = heard.messages[:]
+    assert [key for key, _ in replayed] == [key for key, _ in original]
+    before = [_without_publish_time(p) for _, p in original]
+    assert [_without_publish_time(p) for _, p in replayed] == before
+    # The stream did exercise gaps and missing fiducials, not just the easy case.
+    assert before[-1].seq + 1 > len(before)
+    assert any(f.status == "coasting" for frame in before for f in frame.fiducials)
