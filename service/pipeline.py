@@ -17,6 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
 from .config import ServiceConfig
 from .core.tracker import ArrayTracker, FiducialStatus, TrackResult
@@ -50,6 +51,8 @@ SEVERITY: dict[AlertKind, Severity] = {
 }
 
 TrackerFactory = Callable[[list[int]], ArrayTracker]
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
 
 
 class FrameRejectedError(Exception):
@@ -83,8 +86,16 @@ class _FiducialTrack:
     occluded: bool = False
 
 
-def check_frame(frame: RawFrame) -> None:
-    """Reject frames that are well-formed but impossible (reason ``invalid``/``malformed``)."""
+def check_frame(frame: RawFrame) -> tuple[list[int], FloatArray, BoolArray]:
+    """Reject frames that are well-formed but impossible; else their measurements.
+
+    Returns:
+        The fiducial ids in frame order, their positions (M, 3) mm with NaN rows for
+        fiducials not seen, and which rows were seen (M,).
+
+    Raises:
+        FrameRejectedError: ``malformed`` (version) or ``invalid`` (values).
+    """
     if frame.v != PROTOCOL_VERSION:
         raise FrameRejectedError("malformed", f"unsupported payload version v={frame.v}")
     if frame.seq < 0:
@@ -94,14 +105,18 @@ def check_frame(frame: RawFrame) -> None:
     ids = [f.id for f in frame.fiducials]
     if len(set(ids)) != len(ids):
         raise FrameRejectedError("invalid", f"duplicate fiducial ids in {ids}")
-    for fid in frame.fiducials:
-        if fid.xyz is None:
-            continue
-        for c in fid.xyz:
-            if not (math.isfinite(c) and abs(c) <= MAX_ABS_COORD_MM):
-                raise FrameRejectedError(
-                    "invalid", f"fiducial {fid.id}: coordinate {c!r} out of range"
-                )
+    seen = np.array([f.xyz is not None for f in frame.fiducials])
+    z_mm = np.full((len(ids), 3), np.nan)
+    if seen.any():
+        z_mm[seen] = [f.xyz for f in frame.fiducials if f.xyz is not None]
+        # abs() of a non-finite value is never <= the limit, so this also catches ±inf
+        if not (np.abs(z_mm[seen]) <= MAX_ABS_COORD_MM).all():
+            in_range = (np.abs(z_mm) <= MAX_ABS_COORD_MM).all(axis=1)
+            bad = [i for i, ok, s in zip(ids, in_range, seen, strict=True) if s and not ok]
+            raise FrameRejectedError(
+                "invalid", f"fiducials {bad}: coordinate non-finite or beyond ±10 m"
+            )
+    return ids, z_mm, seen
 
 
 class ArrayPipeline:
@@ -134,6 +149,10 @@ class ArrayPipeline:
         self._status: list[Status] = []
         self._stale = False
         self._geometry = False
+        #: Some fiducial is absent, pending an alert, or not yet seen: check absences.
+        self._absence_state = True
+        #: Some fiducial is flagged occluded: check its edges every frame.
+        self._any_occluded = False
         #: Active alerts by (kind, fiducial); the state queryable lists them.
         self.active: dict[tuple[str, int | None], Alert] = {}
 
@@ -143,7 +162,7 @@ class ArrayPipeline:
         """Accept or reject ``frame``; ``arrival_ns`` is the service's monotonic clock."""
         outcome = FrameOutcome()
         try:
-            check_frame(frame)
+            ids, z_frame, seen_frame = check_frame(frame)
             gap = self._check_sequence(frame)
         except FrameRejectedError as rejected:
             outcome.rejected = rejected
@@ -158,12 +177,16 @@ class ArrayPipeline:
         if self._stale:
             self._stale = False
             outcome.alerts.append(self._edge(frame, "stale", None, False, None, "frames again"))
-        self._ensure_rows(frame)
-        z_mm = np.full((len(self.ids), 3), np.nan)
-        for fid in frame.fiducials:
-            if fid.xyz is not None:
-                z_mm[self._row[fid.id]] = fid.xyz
-        outcome.alerts += self._absence_alerts(frame, z_mm, gap)
+        self._ensure_rows(ids)
+        if ids == self.ids:  # the usual frame: every fiducial listed, in the usual order
+            z_mm, seen = z_frame, seen_frame
+        else:
+            rows = [self._row[i] for i in ids]
+            z_mm = np.full((len(self.ids), 3), np.nan)
+            z_mm[rows] = z_frame
+            seen = ~np.isnan(z_mm[:, 0])
+        if self._absence_state or not seen.all():
+            outcome.alerts += self._absence_alerts(frame, seen, gap)
         assert self._tracker is not None
         result = self._tracker.step(z_mm, dt_s)
         outcome.alerts += self._result_alerts(frame, result)
@@ -220,10 +243,11 @@ class ArrayPipeline:
         self.ids, self._row, self._tracker, self._tracks = [], {}, None, []
         self.last_seq, self.last_t_ns = -1, 0
         self._status = []
+        self._any_occluded = False
 
-    def _ensure_rows(self, frame: RawFrame) -> None:
+    def _ensure_rows(self, ids: list[int]) -> None:
         """Give every fiducial id a row; a new id rebuilds the tracker with all ids."""
-        new = [f.id for f in frame.fiducials if f.id not in self._row]
+        new = [i for i in ids if i not in self._row]
         if not new and self._tracker is not None:
             return
         self.ids = self.ids + new
@@ -233,6 +257,7 @@ class ArrayPipeline:
         for track in self._tracks:  # every filter restarts with the new tracker
             track.absent_frames = 0
         self._status = ["lost"] * len(self.ids)
+        self._absence_state = True
 
     # -- alerts -------------------------------------------------------------------------
 
@@ -262,11 +287,14 @@ class ArrayPipeline:
             self.active.pop((kind, fiducial), None)
         return alert
 
-    def _absence_alerts(self, frame: RawFrame, z_mm: np.ndarray, gap: int) -> list[Alert]:
-        """``missing`` and ``lost`` edges; resets the filters of newly lost fiducials."""
+    def _absence_alerts(self, frame: RawFrame, seen: BoolArray, gap: int) -> list[Alert]:
+        """``missing`` and ``lost`` edges; resets the filters of newly lost fiducials.
+
+        Only called when a fiducial is absent now or was absent before: a frame with
+        everything seen and nothing pending has no edges to find.
+        """
         cfg = self._alerts_cfg
         alerts: list[Alert] = []
-        seen = ~np.isnan(z_mm).any(axis=1)
         lost_rows = np.zeros(len(self.ids), dtype=bool)
         for row, (fid, track) in enumerate(zip(self.ids, self._tracks, strict=True)):
             if seen[row]:
@@ -302,12 +330,14 @@ class ArrayPipeline:
         if lost_rows.any():
             assert self._tracker is not None
             self._tracker.reset(lost_rows)
+        self._absence_state = any(t.absent_frames or t.missing or t.lost for t in self._tracks)
+        self._absence_state |= not all(t.seen_before for t in self._tracks)
         return alerts
 
     def _result_alerts(self, frame: RawFrame, result: TrackResult) -> list[Alert]:
         """``occluded`` and ``geometry`` edges from the tracker's judgement."""
         alerts: list[Alert] = []
-        if result.occluded is not None:
+        if result.occluded is not None and (self._any_occluded or result.occluded.any()):
             shift = result.occlusion_shift_mm
             for row, (fid, track) in enumerate(zip(self.ids, self._tracks, strict=True)):
                 now = bool(result.occluded[row])
@@ -319,6 +349,7 @@ class ArrayPipeline:
                     value = round(float(shift[row]), 4)
                 message = f"shifted by {value} mm" if now else "no longer shifted"
                 alerts.append(self._edge(frame, "occluded", fid, now, value, message))
+            self._any_occluded = bool(result.occluded.any())
         if result.geometry_alarm != self._geometry:
             self._geometry = result.geometry_alarm
             fre = result.pose.fre_mm if result.pose is not None else None

@@ -1,0 +1,69 @@
+"""The latency baseline: a bare relay that does only what any bridge must do.
+
+It subscribes to ``kf/raw/**``, decodes each RawFrame with msgspec, and republishes a
+FilteredFrame-shaped message (positions copied, no filtering) on
+``kf/filtered/{tracker}/{array}``, over the same transport code and Zenoh settings as
+kf-service. ``benchmarks/latency.py`` starts it; it runs until SIGTERM.
+
+    python benchmarks/relay.py --listen tcp/127.0.0.1:7450 [--low-latency]
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+from kf_service.transport import Bus, BusSettings
+from kf_service.wire import (
+    RAW_DECODER,
+    FilteredFiducial,
+    FilteredFrame,
+    encode,
+    parse_stream_key,
+    stream_key,
+)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--listen", required=True)
+    parser.add_argument("--low-latency", action="store_true")
+    args = parser.parse_args()
+    settings = BusSettings(
+        listen=(args.listen,), multicast_scouting=False, low_latency=args.low_latency
+    )
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with Bus(settings) as bus:
+        publishers: dict[str, Callable[[bytes], None]] = {}
+
+        def on_raw(key: str, payload: bytes) -> None:
+            tracker, array = parse_stream_key("kf", "raw", key)
+            frame = RAW_DECODER.decode(payload)
+            out = FilteredFrame(
+                seq=frame.seq,
+                t_ns=frame.t_ns,
+                t_pub_ns=time.time_ns(),
+                fiducials=[
+                    FilteredFiducial(f.id, f.xyz, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), "tracking")
+                    for f in frame.fiducials
+                ],
+            )
+            target = stream_key("kf", "filtered", tracker, array)
+            put = publishers.get(target)
+            if put is None:
+                put = publishers[target] = bus.publisher(target)
+            put(encode(out))
+
+        bus.subscribe("kf/raw/**", on_raw)
+        print("ready", flush=True)
+        stop.wait()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
