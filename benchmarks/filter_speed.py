@@ -158,8 +158,9 @@ def runners(bank: FilterBank, frames: FloatArray) -> tuple[dict[str, Runner], Ba
     return methods, Baselines(fp, tb)
 
 
-def bench_size(n: int, repeats: int, target_s: float, seed: int) -> dict[str, float]:
-    """µs per frame of ``n`` fiducials for each method (median of ``repeats``)."""
+def bench_size(n: int, repeats: int, target_s: float, seed: int) -> tuple[dict[str, float], float]:
+    """µs per frame of ``n`` fiducials per method (median of ``repeats``), and the
+    worst relative disagreement of the bank with the baselines on the timed frames."""
     warm_up = frame_stream(n, WARM_UP_FRAMES, seed)
     bank = FilterBank(n, NOISE, R_MM2, P0_DIAG)
     for k in range(WARM_UP_FRAMES):
@@ -188,14 +189,20 @@ def bench_size(n: int, repeats: int, target_s: float, seed: int) -> dict[str, fl
     if bank._steady is None:
         raise RuntimeError(f"N={n}: the bank left its steady state during the timed run")
 
-    _check_agreement(snapshot, frames, methods[0].position, methods[1].position, baselines)
-    return {m.name: statistics.median(m.times_us) for m in methods}
+    worst = _check_agreement(snapshot, frames, methods[0].position, methods[1].position, baselines)
+    medians = {m.name: statistics.median(m.times_us) for m in methods}
+    return medians, worst
 
 
 def _check_agreement(
     snapshot: FilterBank, frames: FloatArray, fp_end: int, tb_end: int, baselines: Baselines
-) -> None:
-    """Replay the baselines' frames through a copy of the bank and compare states and P."""
+) -> float:
+    """Replay the baselines' frames through a copy of the bank; compare states and P.
+
+    Returns the worst relative disagreement; raises if it exceeds ``TOLERANCE``. States
+    are compared per kind (p, v, a), each on its own scale, covariances on theirs.
+    """
+    worst = 0.0
     for end, states, covariances, name in (
         (fp_end, [f.x for f in baselines.filterpy], [f.P for f in baselines.filterpy], "filterpy"),
         (tb_end, [f.x for f in baselines.textbook], [f.P for f in baselines.textbook], "numpy"),
@@ -204,14 +211,19 @@ def _check_agreement(
         for k in range(WARM_UP_FRAMES, end):
             bank.step(frames[k], DT_S)
         for i in range(bank.n):
-            x_ref, p_ref = np.asarray(states[i]).reshape(9), np.asarray(covariances[i])
-            x_err = np.abs(bank.x[i].reshape(9) - x_ref).max() / max(1.0, np.abs(x_ref).max())
-            p_err = np.abs(bank_covariance_9(bank, i) - p_ref).max() / np.abs(p_ref).max()
+            # axis × [p, v, a], for the bank and the reference alike
+            x_ref, x_bank = np.asarray(states[i]).reshape(3, 3), bank.x[i]
+            scale = np.maximum(1.0, np.abs(x_ref).max(axis=0))
+            x_err = float((np.abs(x_bank - x_ref).max(axis=0) / scale).max())
+            p_ref = np.asarray(covariances[i])
+            p_err = float(np.abs(bank_covariance_9(bank, i) - p_ref).max() / np.abs(p_ref).max())
             if not (x_err <= TOLERANCE and p_err <= TOLERANCE):
                 raise AssertionError(
                     f"bank disagrees with {name} on fiducial {i}: "
                     f"state {x_err:.1e}, covariance {p_err:.1e} (relative)"
                 )
+            worst = max(worst, x_err, p_err)
+    return worst
 
 
 def describe_machine() -> str:
@@ -247,8 +259,10 @@ def main(argv: list[str] | None = None) -> int:
         "| numpy 9×9 vs filterpy | bank vs filterpy |"
     )
     print("|---:|---:|---:|---:|---:|---:|---:|")
+    worst = 0.0
     for n in args.sizes:
-        per_frame = bench_size(n, args.repeats, args.target_ms / 1e3, args.seed)
+        per_frame, disagreement = bench_size(n, args.repeats, args.target_ms / 1e3, args.seed)
+        worst = max(worst, disagreement)
         fp, tb, bank = (per_frame[k] / n for k in ("filterpy", "numpy 9×9", "bank"))
         print(
             f"| {n} | {fp:.2f} | {tb:.2f} | {bank:.3f} | {per_frame['bank']:.2f} "
@@ -256,8 +270,8 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
     print(
-        f"\nbank agrees with filterpy and the numpy 9×9 loop to {TOLERANCE:g} "
-        "(state and covariance) on the timed frames"
+        f"\nbank vs filterpy and the numpy 9×9 loop on the timed frames: worst relative "
+        f"disagreement {worst:.1e} in state and covariance (required <= {TOLERANCE:g})"
     )
     return 0
 

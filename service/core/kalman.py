@@ -22,13 +22,14 @@ Why it is fast, and still exactly the paper's filter:
 3. With a constant ``dt`` the covariance converges to its steady state. Once one
    step changes it by less than ``MERGE_RTOL`` (relative), the gain is frozen and the
    whole step, ``x_k = A x + K (z − H A x)`` for every fiducial and axis together with
-   the innovation, is a single (N, 15) × (15, 15) product, until ``dt`` changes, a
+   the innovation, is a single (N, 18) × (18, 18) product, until ``dt`` changes, a
    fiducial is missed or a filter restarts. At 200 fps that is almost every frame.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -45,6 +46,18 @@ IntArray = NDArray[np.intp]
 MERGE_RTOL = 1e-13
 
 _UNINITIALISED = -1
+#: Columns of the steady step's buffer: state (9), z (3), y (3), S⁻¹ y (3).
+_WIDTH = 18
+
+
+def _row_dot_einsum(a: FloatArray, b: FloatArray) -> FloatArray:
+    out: FloatArray = np.einsum("ij,ij->i", a, b)
+    return out
+
+
+#: Row-wise dot product, (N, k) · (N, k) -> (N,): numpy >= 2 does it in one ufunc call
+#: (about half the cost of ``(a * b).sum(1)`` at small N); einsum on older numpy.
+_row_dot: Callable[[FloatArray, FloatArray], FloatArray] = getattr(np, "vecdot", _row_dot_einsum)
 
 
 class StepResult(NamedTuple):
@@ -98,10 +111,11 @@ class FilterBank:
         self.noise = noise
         self.r_mm2 = np.asarray(r_mm2, dtype=np.float64).reshape(3)
         self.p0 = np.diag(np.asarray(p0_diag, dtype=np.float64).reshape(3))
-        # One row per fiducial: [state (axis-major, 9) | this frame's z (3) | y (3)],
-        # so the steady step is one product whose result is the next buffer.
-        # z and y slots must be finite: NaN × 0 in the product would poison every row.
-        self._w = np.zeros((n, 15))
+        # One row per fiducial: [state (axis-major, 9) | this frame's z (3) | y (3) |
+        # S⁻¹ y (3)], so the steady step is one product whose result is the next buffer.
+        # The slots after the state must be finite: NaN × 0 in the product would poison
+        # every row.
+        self._w = np.zeros((n, _WIDTH))
         self._w[:, :9] = np.nan
         self.group = np.full(n, _UNINITIALISED, dtype=np.intp)
         self.pg = np.empty((0, 3, 3, 3))
@@ -179,13 +193,14 @@ class FilterBank:
         # dominates, and ``dot`` reaches BLAS with about half of it (measured).
         w = self._w
         w[:, 9:12] = z_mm
-        # [x_k | 0 | y_k] = [x_{k-1} | z_k | ·] · G, where per axis
+        # [x_k | 0 | y_k | S⁻¹ y_k] = [x_{k-1} | z_k | · | ·] · G, where per axis
         #   x_k = (I − K H) A x_{k-1} + K z_k   (= x⁻ + K (z − H x⁻), x⁻ = A x_{k-1})
         #   y_k = z_k − H A x_{k-1}             (the innovation)
         out = w.dot(gain.g)
-        y = out[:, 12:]
-        # NIS = yᵀ S⁻¹ y  (S diagonal across axes)
-        nis = (y * y).dot(gain.s_inv)
+        y = out[:, 12:15]
+        # NIS = yᵀ S⁻¹ y  (S diagonal across axes): one row-wise dot, the product
+        # having already scaled the second factor
+        nis = _row_dot(y, out[:, 15:])
         # A non-finite z (not seen) poisons this sum; the general step redoes the frame.
         if not math.isfinite(nis.dot(gain.ones_n)):
             return None
@@ -332,12 +347,11 @@ class FilterBank:
 class _SteadyGain(NamedTuple):
     """The frozen gain of a converged single-group bank, laid out for one product.
 
-    ``g`` is (15, 15); the ``*_rows`` arrays are read-only (N, 3) views handed out as
+    ``g`` is (18, 18); the ``*_rows`` arrays are read-only (N, 3) views handed out as
     results, built once here rather than on every frame.
     """
 
     g: FloatArray
-    s_inv: FloatArray
     std_rows: FloatArray
     s_rows: FloatArray
     all_true: BoolArray
@@ -365,19 +379,19 @@ class _SteadyGain(NamedTuple):
         s = p_prior[:, 0, 0] + r_mm2
         # K = P⁻ Hᵀ S⁻¹
         k = p_prior[:, :, 0] / s[:, None]
-        g = np.zeros((15, 15))
+        g = np.zeros((_WIDTH, _WIDTH))
         for axis in range(3):
             block = slice(3 * axis, 3 * axis + 3)
             # (I − K H) A, transposed because the state is a row vector here
             m = (np.eye(3) - np.outer(k[axis], [1.0, 0.0, 0.0])) @ a
             g[block, block] = m.T
             g[9 + axis, block] = k[axis]
-            # y = z − H A x
+            # y = z − H A x, and S⁻¹ y beside it
             g[block, 12 + axis] = -a[0]
             g[9 + axis, 12 + axis] = 1.0
+            g[:, 15 + axis] = g[:, 12 + axis] / s[axis]
         return _SteadyGain(
             g=g,
-            s_inv=1.0 / s,
             std_rows=np.broadcast_to(np.sqrt(p_after[:, 0, 0]), (n, 3)),
             s_rows=np.broadcast_to(s, (n, 3)),
             all_true=np.broadcast_to(True, (n,)),
