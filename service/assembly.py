@@ -51,6 +51,7 @@ def build_tracker(config: ServiceConfig, array: str, fiducial_ids: list[int]) ->
     """
     f = config.filter
     moving = switch = None
+    moving_p0 = f.adaptive.moving_p0_diag
     if f.model == "adaptive":
         a = f.adaptive
         moving = WhiteJerkNoise(a.moving_q_jerk_mm2_s5)
@@ -73,6 +74,7 @@ def build_tracker(config: ServiceConfig, array: str, fiducial_ids: list[int]) ->
         f.r_mm2,
         f.p0_diag,
         moving_noise=moving,
+        moving_p0_diag=moving_p0,
         switch=switch,
         gate=gate,
         geometry=geometry,

@@ -40,6 +40,7 @@ class AdaptiveConfig(_Section):
     """
 
     moving_q_jerk_mm2_s5: PositiveFloat = 1e5
+    moving_p0_diag: PositiveVector3 = (1.0, 1e4, 1e6)
     enter_nis: PositiveFloat = 6.0
     smoothing: float = Field(0.3, gt=0, le=1)
     still_speed_mm_s: PositiveFloat = 5.0

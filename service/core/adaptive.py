@@ -20,6 +20,7 @@ Units: NIS is dimensionless (3 dof per fiducial), speeds mm/s, frames are counts
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -95,6 +96,17 @@ def predict(bank: FilterBank, dt_s: float) -> Prior:
     return Prior(position, var)
 
 
+def _median_speed(result: StepResult) -> float:
+    """Median fiducial speed of a bank's result, mm/s (0 when no filter holds a state)."""
+    v = result.velocity_mm_s
+    speeds = sorted(math.sqrt(x * x + y * y + z * z) for x, y, z in v.tolist())
+    finite = [speed for speed in speeds if math.isfinite(speed)]
+    if not finite:
+        return 0.0
+    mid = len(finite) // 2
+    return finite[mid] if len(finite) % 2 else 0.5 * (finite[mid - 1] + finite[mid])
+
+
 class MotionAdaptiveFilter:
     """Two filter banks over the same measurements and a still/moving switch.
 
@@ -103,8 +115,11 @@ class MotionAdaptiveFilter:
         still_noise: the still model (the paper's ``Q``).
         moving_noise: the moving model (white jerk).
         r_mm2: measurement variance per axis, mm², (3,).
-        p0_diag: initial covariance diagonal of ``[p, v, a]``.
+        p0_diag: initial covariance diagonal of ``[p, v, a]`` of the still bank.
         settings: switch thresholds.
+        moving_p0_diag: the moving bank's, mm², (mm/s)², (mm/s²)²: a filter restarted on
+            a hand-held array may be moving at 100 mm/s, so ``P0 = 1`` would make it
+            trust ``v = 0`` and lag for a second.
     """
 
     def __init__(
@@ -115,9 +130,10 @@ class MotionAdaptiveFilter:
         r_mm2: tuple[float, float, float],
         p0_diag: tuple[float, float, float],
         settings: SwitchSettings,
+        moving_p0_diag: tuple[float, float, float] = (1.0, 1e4, 1e6),
     ) -> None:
         self.still = FilterBank(n, still_noise, r_mm2, p0_diag)
-        self.moving_bank = FilterBank(n, moving_noise, r_mm2, p0_diag)
+        self.moving_bank = FilterBank(n, moving_noise, r_mm2, moving_p0_diag)
         self.settings = settings
         self.moving = False
         self.motion_stat = float("nan")
@@ -136,9 +152,20 @@ class MotionAdaptiveFilter:
 
     def step(self, z_mm: FloatArray, dt_s: float) -> StepResult:
         """Step both banks on ``z_mm`` (N, 3) and return the output bank's result."""
-        still = self.still.step(z_mm, dt_s)
         moving = self.moving_bank.step(z_mm, dt_s)
         s = self.settings
+        if self._settled < 0:
+            # Moving, and the still bank is waiting to be restarted: it is not stepped,
+            # which also spares the frame a second filter step.
+            self._slow_frames = (
+                self._slow_frames + 1 if _median_speed(moving) < s.still_speed_mm_s else 0
+            )
+            if self._slow_frames >= s.still_frames:
+                self.still.reset(np.ones(self.still.n, dtype=bool))
+                self.motion_stat = float("nan")
+                self._settled = 0
+            return moving
+        still = self.still.step(z_mm, dt_s)
         frame_stat = trimmed_mean_nis(still.nis)
         if np.isfinite(frame_stat):
             if np.isfinite(self.motion_stat):
@@ -150,15 +177,8 @@ class MotionAdaptiveFilter:
             # The still bank lags: it is motion (or a restarted bank caught it moving).
             self.moving = True
             self._slow_frames = 0
-            self._settled = -(10**9)  # must be restarted before it is trusted again
-        elif self.moving:
-            speed = np.linalg.norm(moving.velocity_mm_s, axis=1)
-            median_speed = float(np.median(speed[np.isfinite(speed)])) if speed.size else 0.0
-            self._slow_frames = self._slow_frames + 1 if median_speed < s.still_speed_mm_s else 0
-            if self._settled < 0 and self._slow_frames >= s.still_frames:
-                self.still.reset(np.ones(self.still.n, dtype=bool))
-                self.motion_stat = float("nan")
-                self._settled = 0
-            elif self._settled >= s.settle_frames:
-                self.moving = False
+            self._settled = -1  # must be restarted before it is trusted again
+            return moving
+        if self.moving and self._settled >= s.settle_frames:
+            self.moving = False
         return moving if self.moving else still

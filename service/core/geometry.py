@@ -18,6 +18,7 @@ the filter's innovations (a jump of one fiducial against its own history) must d
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -51,26 +52,71 @@ def rigid_fit(geometry_mm: FloatArray, points_mm: FloatArray) -> RigidFit | None
     Both are (M, 3), rows paired. Returns None for fewer than three points or a
     (near-)collinear geometry, whose rotation about its own line is undetermined.
     """
-    m = geometry_mm.shape[0]
-    if m < 3:
+    if geometry_mm.shape[0] < 3 or is_collinear(geometry_mm):
         return None
     g_mean = geometry_mm.mean(axis=0)
+    return _kabsch(geometry_mm - g_mean, g_mean, points_mm)
+
+
+def is_collinear(geometry_mm: FloatArray) -> bool:
+    """Whether the points (M, 3) lie on one line (or one point), to ``COLLINEAR_RTOL``."""
+    centred = geometry_mm - geometry_mm.mean(axis=0)
+    shape = np.linalg.svd(centred, compute_uv=False)
+    return bool(shape.shape[0] < 2 or shape[1] <= COLLINEAR_RTOL * shape[0])
+
+
+def _kabsch(g0: FloatArray, g_mean: FloatArray, points_mm: FloatArray) -> RigidFit:
+    """The fit for a geometry already centred (``g0``, its mean ``g_mean``), (M, 3)."""
     p_mean = points_mm.mean(axis=0)
-    g0 = geometry_mm - g_mean
     p0 = points_mm - p_mean
-    shape = np.linalg.svd(g0, compute_uv=False)
-    if shape[1] <= COLLINEAR_RTOL * shape[0]:
-        return None
     # Cross-covariance H = Σ g0ᵢ p0ᵢᵀ; with H = U S Vᵀ the best rotation is V D Uᵀ.
     u, _, vt = np.linalg.svd(g0.T @ p0)
     # D = diag(1, 1, det(V Uᵀ)) keeps a proper rotation: without it a noisy or planar
     # set can be "fitted" by a reflection, which no rigid array can do.
-    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
-    rotation = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    rotation = vt.T @ u.T
+    if _det3(rotation) < 0.0:
+        vt[2] = -vt[2]
+        rotation = vt.T @ u.T
     translation = p_mean - rotation @ g_mean
-    residual = points_mm - (geometry_mm @ rotation.T + translation)
-    fre = float(np.sqrt((residual * residual).sum() / m))
+    residual = p0 - g0 @ rotation.T
+    fre = math.sqrt(float(np.einsum("ij,ij->", residual, residual)) / g0.shape[0])
     return RigidFit(rotation, translation, fre)
+
+
+def _det3(m: FloatArray) -> float:
+    """Determinant of a 3×3 matrix, without LAPACK's overhead."""
+    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    return float(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g))
+
+
+class RigidFitter:
+    """``rigid_fit`` for one array's geometry, with per-subset work done once.
+
+    The geometry never changes, so centring and the collinearity check of each subset
+    of rows are cached (a 4-fiducial array has 16 subsets at most).
+
+    Args:
+        geometry_mm: the array's fiducials in its own frame, (N, 3) mm.
+    """
+
+    def __init__(self, geometry_mm: FloatArray) -> None:
+        self.geometry_mm = geometry_mm
+        self._cache: dict[bytes, tuple[FloatArray, FloatArray] | None] = {}
+
+    def fit(self, points_mm: FloatArray, mask: BoolArray) -> RigidFit | None:
+        """The fit over rows ``mask`` of ``points_mm`` (N, 3), or None if undetermined."""
+        key = mask.tobytes()
+        if key not in self._cache:
+            sub = self.geometry_mm[mask]
+            if sub.shape[0] < 3 or is_collinear(sub):
+                self._cache[key] = None
+            else:
+                g_mean = sub.mean(axis=0)
+                self._cache[key] = (sub - g_mean, g_mean)
+        entry = self._cache[key]
+        if entry is None:
+            return None
+        return _kabsch(entry[0], entry[1], points_mm[mask])
 
 
 def rigid_fit_masked(

@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .adaptive import MotionAdaptiveFilter, SwitchSettings, predict
-from .geometry import DeletionTest, RigidFit, map_geometry, rigid_fit
+from .geometry import DeletionTest, RigidFit, RigidFitter, map_geometry
 from .kalman import FilterBank, StepResult
 from .noise import ProcessNoise
 from .occlusion import (
@@ -103,10 +103,13 @@ class GateSettings:
     Attributes:
         nis_gate: χ² (3 dof) level; 30 is exceeded by chance about once in 10⁶ tests.
         max_consecutive: frames in a row one fiducial may be rejected (a step outlasts it).
+        young_frames: a filter that (re)started fewer frames ago is not gated: its
+            prediction cannot be trusted yet.
     """
 
     nis_gate: float = 30.0
     max_consecutive: int = 2
+    young_frames: int = 20
 
 
 @dataclass(frozen=True)
@@ -142,6 +145,7 @@ class ArrayTracker:
         r_mm2: measurement variance per axis (3,), mm².
         p0_diag: initial covariance diagonal for ``[p, v, a]`` (3,).
         moving_noise: the moving model; with it the tracker is motion-adaptive.
+        moving_p0_diag: the moving model's initial covariance diagonal.
         switch: thresholds of the still/moving switch (with ``moving_noise``).
         gate: the spike gate, or None for none (the paper).
         geometry: the array's geometry and occlusion settings, or None (no pose).
@@ -155,6 +159,7 @@ class ArrayTracker:
         p0_diag: tuple[float, float, float],
         *,
         moving_noise: ProcessNoise | None = None,
+        moving_p0_diag: tuple[float, float, float] = (1.0, 1e4, 1e6),
         switch: SwitchSettings | None = None,
         gate: GateSettings | None = None,
         geometry: GeometrySettings | None = None,
@@ -164,17 +169,23 @@ class ArrayTracker:
         self.adaptive: MotionAdaptiveFilter | None = None
         if moving_noise is not None:
             self.adaptive = MotionAdaptiveFilter(
-                n, noise, moving_noise, r_mm2, p0_diag, switch or SwitchSettings()
+                n, noise, moving_noise, r_mm2, p0_diag, switch or SwitchSettings(), moving_p0_diag
             )
             self.bank = self.adaptive.still
         else:
             self.bank = FilterBank(n, noise, r_mm2, p0_diag)
         self.gate = gate
         self._rejected_run = np.zeros(n, dtype=np.int64)
+        # Frames since each filter (re)started. A young filter (v = 0 after a restart)
+        # lags a moving array: it is not gated, and with geometry it is reconstructed
+        # rather than trusted until it has run ``clear_window`` frames.
+        self._age = np.zeros(n, dtype=np.int64)
         self.geometry = geometry
         if geometry is not None:
             if geometry.geometry_mm.shape != (n, 3):
                 raise ValueError(f"geometry_mm must have shape ({n}, 3)")
+            self._fitter = RigidFitter(geometry.geometry_mm)
+            self._all_rows = np.ones(n, dtype=bool)
             self._deletion = DeletionTest.build(geometry.geometry_mm, np.ones(n, dtype=bool))
             self._latch = OcclusionLatch(n, geometry.latch)
             self._detect = WindowMean(n, geometry.detect_window)
@@ -182,6 +193,7 @@ class ArrayTracker:
             self._clear = WindowMean(n, geometry.clear_window)
             self._fre_run = 0
             self._alarm = False
+            self._raised_by_geometry = False
             self._sigma = np.sqrt(self.r_mm2)
 
     def _output_bank(self) -> FilterBank:
@@ -194,6 +206,7 @@ class ArrayTracker:
         else:
             self.bank.reset(rows)
         self._rejected_run[rows] = 0
+        self._age[rows] = 0
         if self.geometry is not None:
             self._latch.drop(rows)
             for window in (self._detect, self._innov, self._clear):
@@ -209,6 +222,7 @@ class ArrayTracker:
             rejected = nis_gate(
                 nis_pred, self.gate.nis_gate, self._rejected_run, self.gate.max_consecutive
             )
+            rejected &= self._age >= self.gate.young_frames
             self._rejected_run = np.where(rejected, self._rejected_run + 1, 0)
             if rejected.any():
                 z_mm = z_mm.copy()
@@ -225,6 +239,7 @@ class ArrayTracker:
         status[rejected & live] = FiducialStatus.REJECTED
         status[~live] = FiducialStatus.LOST
         moving = self.adaptive is not None and self.adaptive.moving
+        self._age = np.where(live, self._age + 1, 0)
         if self.geometry is None:
             return TrackResult(
                 position_mm=result.position_mm,
@@ -250,25 +265,41 @@ class ArrayTracker:
         g = settings.geometry_mm
         seen = np.isfinite(z_mm).all(axis=1) & live
         self._push_detection(g, z_mm, result, seen)
+        geo_levels = self._deletion_levels()
         if not self._latch.latched.any():
-            candidate, level = self._candidate(moving)
+            candidate, level, by_geometry = self._candidate(moving, geo_levels)
             self._latch.update_raise(candidate, level)
             if self._latch.latched.any():
                 self._clear.clear(np.ones(self.n, dtype=bool))
+                self._raised_by_geometry = by_geometry
         latched = self._latch.latched.copy()
-        trusted = live & ~latched
-        fit = rigid_fit(g[trusted], result.position_mm[trusted]) if trusted.sum() >= 3 else None
+        trusted = live & ~latched & (self._age > settings.clear_window)
+        fit = self._fitter.fit(result.position_mm, trusted)
         untrusted = ~trusted | ~seen
         shift = np.full(self.n, np.nan)
         if fit is not None and latched.any():
             row = int(np.flatnonzero(latched)[0])
-            shift[row] = self._update_clear(g, z_mm, fit, row, seen[row])
+            # A shift the deletion test raised is cleared by the same test (it needs no
+            # extrapolation from the others, which is poor for a fiducial far from a thin
+            # triangle of them); one only the innovations saw is cleared by its residual
+            # against the others' pose.
+            use_geometry = self._raised_by_geometry and geo_levels is not None
+            own_level = float(geo_levels[row]) if use_geometry and geo_levels is not None else None
+            shift[row] = self._update_clear(g, z_mm, fit, row, seen[row], own_level)
+            if not self._latch.latched[row]:
+                # Uncovered: its filters spent the cover following the shifted point and
+                # would take seconds to forget it; restart them from the next measurement.
+                cleared = np.zeros(self.n, dtype=bool)
+                cleared[row] = True
+                self.reset(cleared)
 
         position, velocity, std = result.position_mm, result.velocity_mm_s, result.std_mm
         pose = None
         if fit is not None:
             pose = PoseEstimate(fit.rotation, fit.translation_mm, fit.fre_mm, trusted)
-            rebuild = untrusted & ~((status == FiducialStatus.REJECTED) & ~latched)
+            # A trusted fiducial gated for a spike keeps its prediction (status rejected).
+            spiked = (status == FiducialStatus.REJECTED) & trusted
+            rebuild = untrusted & ~spiked
             if rebuild.any():
                 position, velocity, std = position.copy(), velocity.copy(), std.copy()
                 placed = map_geometry(fit, g)
@@ -293,9 +324,19 @@ class ArrayTracker:
         )
 
     def _update_clear(
-        self, g: FloatArray, z_mm: FloatArray, fit: RigidFit, row: int, seen: bool
+        self,
+        g: FloatArray,
+        z_mm: FloatArray,
+        fit: RigidFit,
+        row: int,
+        seen: bool,
+        geometry_level: float | None,
     ) -> float:
-        """Feed the latched fiducial's residual against the others' pose; its shift, mm."""
+        """Feed the latched fiducial's clearing test; returns its estimated shift, mm.
+
+        The shift is the window mean of its residual against the others' pose; the
+        clearing statistic is ``geometry_level`` when given, else that residual's.
+        """
         leave_out = np.full((self.n, 3), np.nan)
         if seen:
             leave_out[row] = z_mm[row] - (fit.rotation @ g[row] + fit.translation_mm)
@@ -305,6 +346,8 @@ class ArrayTracker:
         if count == 0:
             return float("nan")
         level = count * float(np.sum((mean / self._sigma) ** 2))
+        if geometry_level is not None:
+            level = geometry_level
         if count >= self._clear.window // 2:
             self._latch.update_clear(row, level)
         return float(np.linalg.norm(mean))
@@ -315,7 +358,7 @@ class ArrayTracker:
         """Feed this frame's raw-fit residuals and innovations into the test windows."""
         residual = np.full((self.n, 3), np.nan)
         if self._deletion is not None and seen.all():
-            fit = rigid_fit(g, z_mm)
+            fit = self._fitter.fit(z_mm, self._all_rows)
             if fit is not None:
                 # Whitened per tracker axis, then into the array frame (row vectors: r·R).
                 raw_residual = z_mm - map_geometry(fit, g)
@@ -323,8 +366,20 @@ class ArrayTracker:
         self._detect.push(residual)
         self._innov.push(result.innovation_mm / np.sqrt(result.innovation_var_mm2))
 
-    def _candidate(self, moving: bool) -> tuple[int | None, float]:
-        """The fiducial that best explains the windowed residuals, and its statistic.
+    def _deletion_levels(self) -> FloatArray | None:
+        """The deletion statistic of every fiducial over the window (χ², 3 dof), or None."""
+        count = self._detect.count
+        if self._deletion is None or count.min() < self._detect.window // 2:
+            return None
+        d, _ = self._deletion.statistics(self._detect.mean())
+        levels: FloatArray = d * count  # whitened window means have variance 1/count
+        return levels
+
+    def _candidate(
+        self, moving: bool, geo_levels: FloatArray | None
+    ) -> tuple[int | None, float, bool]:
+        """The fiducial that best explains the windowed residuals, its statistic, and
+        whether geometry (rather than the innovations alone) named it.
 
         Geometry first (the deletion test; near-ties go to the fiducial whose own
         innovations jumped). On a still array the innovation test may also name a
@@ -338,22 +393,21 @@ class ArrayTracker:
         )
         best: int | None = None
         best_level = 0.0
-        count = self._detect.count
-        if self._deletion is not None and count.min() >= self._detect.window // 2:
-            d, _ = self._deletion.statistics(self._detect.mean())
-            level = d * count  # the window mean of whitened residuals has variance 1/count
-            best = int(np.argmax(level))
-            ties = np.flatnonzero(level >= self.geometry.tie_ratio * level[best])
+        by_geometry = False
+        if geo_levels is not None:
+            best = int(np.argmax(geo_levels))
+            ties = np.flatnonzero(geo_levels >= self.geometry.tie_ratio * geo_levels[best])
             if ties.size > 1:
                 best = int(ties[np.argmax(jump[ties])])
-            best_level = float(level[best])
+            best_level = float(geo_levels[best])
+            by_geometry = True
         if not moving and self._innov.count.min() >= self._innov.window // 2:
             loudest = int(np.argmax(jump))
             others = np.delete(jump, loudest)
             quiet = others.max(initial=0.0) < self.geometry.latch.off_level
             if quiet and jump[loudest] > best_level:
-                best, best_level = loudest, float(jump[loudest])
-        return best, best_level
+                best, best_level, by_geometry = loudest, float(jump[loudest]), False
+        return best, best_level, by_geometry
 
     def _geometry_alarm(self, settings: GeometrySettings, fit: RigidFit | None) -> bool:
         """FRE above ``fre_max_mm`` for ``fre_frames`` frames raises; as many below clear."""
