@@ -37,8 +37,8 @@ from kf_service.core import FilterBank, PaperNoise
 
 FloatArray = NDArray[np.float64]
 
-#: R = the simulated noise's variance per axis: (0.15², 0.15², 0.21²) mm².
-R_MM2: FloatArray = np.round(np.square(np.asarray(PAPER_NOISE_STD_MM, dtype=np.float64)), 12)
+#: R = the simulated noise's variance per axis (PAPER_NOISE_STD_MM squared), mm².
+R_MM2: FloatArray = np.array([0.15**2, 0.15**2, 0.21**2]).round(12)
 P0_DIAG = (1.0, 1.0, 1.0)
 READINGS = {"matching": 1e-6, "literal": 1e-3}  # name -> q of Q = q·I
 AXES = "XYZ"
