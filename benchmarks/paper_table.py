@@ -31,13 +31,12 @@ import sys
 import numpy as np
 from numpy.typing import NDArray
 
-from kf_clients.sim.scenarios.base import PAPER_NOISE_STD_MM
 from kf_clients.sim.scenarios.paper import BURN_IN_FRAMES, generate
 from kf_service.core import FilterBank, PaperNoise
 
 FloatArray = NDArray[np.float64]
 
-#: R = the simulated noise's variance per axis (PAPER_NOISE_STD_MM squared), mm².
+#: R = the simulated noise's variance per axis (the std 0.15, 0.15, 0.21 mm of scenarios.base.PAPER_NOISE_STD_MM, squared), mm².
 R_MM2: FloatArray = np.array([0.15**2, 0.15**2, 0.21**2]).round(12)
 P0_DIAG = (1.0, 1.0, 1.0)
 READINGS = {"matching": 1e-6, "literal": 1e-3}  # name -> q of Q = q·I
