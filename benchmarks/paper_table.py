@@ -36,7 +36,8 @@ from kf_service.core import FilterBank, PaperNoise
 
 FloatArray = NDArray[np.float64]
 
-#: R = the simulated noise's variance per axis (the std 0.15, 0.15, 0.21 mm of scenarios.base.PAPER_NOISE_STD_MM, squared), mm².
+#: R = the simulated noise's variance per axis, mm²: the squares of the standard
+#: deviations 0.15, 0.15, 0.21 mm of ``scenarios.base.PAPER_NOISE_STD_MM``.
 R_MM2: FloatArray = np.array([0.15**2, 0.15**2, 0.21**2]).round(12)
 P0_DIAG = (1.0, 1.0, 1.0)
 READINGS = {"matching": 1e-6, "literal": 1e-3}  # name -> q of Q = q·I
