@@ -2,7 +2,7 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/filter_speed.py [--sizes 4 16 64 256] [--repeats 7]
+    .venv/bin/python benchmarks/filter_speed.py [--sizes 4 16 64 256] [--repeats 11]
 
 For each number of fiducials N, every method filters the same stream of frames
 (the paper's parameters: Q = 1e-6·I, R = diag(0.15², 0.15², 0.21²) mm², P0 = I,
@@ -11,7 +11,9 @@ covariance has converged (its frozen-gain path), and the two baselines start fro
 the bank's state, so all three do the work of a long-running session. The repeats
 of the three methods are interleaved, so a slow spell of this shared machine hits
 them alike. The table gives the median over repeats of µs per fiducial-update
-(one predict and one update of one fiducial) and the speed-up against filterpy.
+(one predict and one update of one fiducial) and the speed-up against filterpy: the
+median over repeats of the ratio within each repeat, which cancels a slow spell that
+spans a repeat's three blocks.
 
 After timing, a copy of the bank taken before the timed run is stepped over exactly
 the frames each baseline was timed on, and its positions and covariances are checked
@@ -158,9 +160,11 @@ def runners(bank: FilterBank, frames: FloatArray) -> tuple[dict[str, Runner], Ba
     return methods, Baselines(fp, tb)
 
 
-def bench_size(n: int, repeats: int, target_s: float, seed: int) -> tuple[dict[str, float], float]:
-    """µs per frame of ``n`` fiducials per method (median of ``repeats``), and the
-    worst relative disagreement of the bank with the baselines on the timed frames."""
+def bench_size(
+    n: int, repeats: int, target_s: float, seed: int
+) -> tuple[dict[str, list[float]], float]:
+    """µs per frame of ``n`` fiducials per method and repeat, and the worst relative
+    disagreement of the bank with the baselines on the timed frames."""
     warm_up = frame_stream(n, WARM_UP_FRAMES, seed)
     bank = FilterBank(n, NOISE, R_MM2, P0_DIAG)
     for k in range(WARM_UP_FRAMES):
@@ -190,8 +194,7 @@ def bench_size(n: int, repeats: int, target_s: float, seed: int) -> tuple[dict[s
         raise RuntimeError(f"N={n}: the bank left its steady state during the timed run")
 
     worst = _check_agreement(snapshot, frames, methods[0].position, methods[1].position, baselines)
-    medians = {m.name: statistics.median(m.times_us) for m in methods}
-    return medians, worst
+    return {m.name: m.times_us for m in methods}, worst
 
 
 def _check_agreement(
@@ -245,15 +248,18 @@ def describe_machine() -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[4, 16, 64, 256])
-    parser.add_argument("--repeats", type=int, default=7, help="timed blocks per method")
-    parser.add_argument("--target-ms", type=float, default=30.0, help="length of one block")
+    parser.add_argument("--repeats", type=int, default=11, help="timed blocks per method")
+    parser.add_argument("--target-ms", type=float, default=20.0, help="length of one block")
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be at least 1")
 
     print(describe_machine())
-    print(f"median of {args.repeats} interleaved blocks of ~{args.target_ms:g} ms per method\n")
+    print(
+        f"{args.repeats} interleaved repeats of ~{args.target_ms:g} ms per method: median "
+        "times, and median of the per-repeat ratios\n"
+    )
     print(
         "| N | filterpy µs/fid | numpy 9×9 µs/fid | bank µs/fid | bank µs/frame "
         "| numpy 9×9 vs filterpy | bank vs filterpy |"
@@ -261,12 +267,18 @@ def main(argv: list[str] | None = None) -> int:
     print("|---:|---:|---:|---:|---:|---:|---:|")
     worst = 0.0
     for n in args.sizes:
-        per_frame, disagreement = bench_size(n, args.repeats, args.target_ms / 1e3, args.seed)
+        times, disagreement = bench_size(n, args.repeats, args.target_ms / 1e3, args.seed)
         worst = max(worst, disagreement)
-        fp, tb, bank = (per_frame[k] / n for k in ("filterpy", "numpy 9×9", "bank"))
+        fp, tb, bank = (statistics.median(times[k]) for k in ("filterpy", "numpy 9×9", "bank"))
+        tb_ratio = statistics.median(
+            f / t for f, t in zip(times["filterpy"], times["numpy 9×9"], strict=True)
+        )
+        bank_ratio = statistics.median(
+            f / b for f, b in zip(times["filterpy"], times["bank"], strict=True)
+        )
         print(
-            f"| {n} | {fp:.2f} | {tb:.2f} | {bank:.3f} | {per_frame['bank']:.2f} "
-            f"| {fp / tb:.2f}× | {fp / bank:.0f}× |",
+            f"| {n} | {fp / n:.2f} | {tb / n:.2f} | {bank / n:.3f} | {bank:.2f} "
+            f"| {tb_ratio:.2f}× | {bank_ratio:.0f}× |",
             flush=True,
         )
     print(
