@@ -22,8 +22,9 @@ Why it is fast, and still exactly the paper's filter:
 3. With a constant ``dt`` the covariance converges to its steady state. Once one
    step changes it by less than ``MERGE_RTOL`` (relative), the gain is frozen and the
    whole step, ``x_k = A x + K (z − H A x)`` for every fiducial and axis together with
-   the innovation, is a single (N, 18) × (18, 18) product, until ``dt`` changes, a
-   fiducial is missed or a filter restarts. At 200 fps that is almost every frame.
+   the innovation ``y`` and ``S⁻¹ y`` (for the NIS), is a single (N, 18) × (18, 18)
+   product, until ``dt`` or the noise model changes, a fiducial is missed or a filter
+   restarts. In a long session at 200 fps that is almost every frame.
 """
 
 from __future__ import annotations
@@ -155,9 +156,10 @@ class FilterBank:
         """Advance every filter by ``dt_s`` seconds and apply this frame's measurements.
 
         Args:
-            z_mm: measured positions, shape (N, 3), mm. A row with any NaN means the
-                fiducial was not seen (or was gated out by the caller): its filter
-                predicts only. A row of an uninitialised filter starts it.
+            z_mm: measured positions, shape (N, 3), mm. A row with any non-finite
+                coordinate (NaN, ±inf) means the fiducial was not seen (or was gated
+                out by the caller): its filter predicts only. A seen row of an
+                uninitialised filter starts it.
             dt_s: time since the previous step, seconds, > 0.
         """
         gain = self._steady
