@@ -72,6 +72,16 @@ def error_table(
     return table
 
 
+def mean_over_fiducials(table: list[list[ErrorCell]], field: str) -> list[float]:
+    """Per axis, the mean of one ErrorCell ``field`` over the fiducials that have it."""
+    out = []
+    for axis in range(3):
+        values = [getattr(row[axis], field) for row in table]
+        finite = [v for v in values if math.isfinite(v)]
+        out.append(sum(finite) / len(finite) if finite else math.nan)
+    return out
+
+
 def percentiles(values: NDArray[np.float64] | IntArray) -> dict[str, float]:
     """``{n, p50, p90, p99, max}`` of ``values`` (NaN statistics when empty)."""
     data = np.asarray(values, dtype=np.float64)

@@ -114,11 +114,8 @@ def array_report(
                 for fid, row in zip(truth.ids, cells, strict=True)
             ],
             "mean": {
-                key: [float(np.nanmean([getattr(r[a], key) for r in cells])) for a in range(3)]
-                for key in ("raw_mse", "filtered_mse")
-            }
-            if cells
-            else None,
+                key: analysis.mean_over_fiducials(cells, key) for key in ("raw_mse", "filtered_mse")
+            },
         }
     report = {
         "tracker": tracker,

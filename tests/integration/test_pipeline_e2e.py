@@ -21,7 +21,7 @@ import yaml
 
 from kf_service.wire import RawFiducial, RawFrame, encode, stream_key
 
-from ..conftest import REPO
+from ..conftest import REPO, free_port
 from .conftest import RunningService, command, wait_until
 
 pytestmark = pytest.mark.integration
@@ -36,11 +36,23 @@ PAPER_FILTER = {
 N_FRAMES = 1000
 
 
-def paper_yaml() -> str:
+#: Zenoh drops a message that waits more than ``wait_before_drop`` (1 ms by default) for
+#: room in a full send queue. On this 2-core machine, shared with other test runs, the
+#: daemon's sending thread is sometimes off the CPU that long and a few filtered frames
+#: never leave it. This test counts every frame through the recorder, so it lets the
+#: daemon wait up to 0.2 s instead; the daemon's own loss figures are benchmarks' business.
+ZENOH_PATIENT = (
+    "{transport: {link: {tx: {queue: {congestion_control: {drop: {wait_before_drop: 200000}}}}}}}"
+)
+
+
+def paper_yaml(tmp_path: Path) -> str:
     """The filter section of deploy/paper.yaml (the fixture sets endpoints and ports)."""
     path = REPO / "deploy" / "paper.yaml"
     section = yaml.safe_load(path.read_text())["filter"] if path.exists() else PAPER_FILTER
-    return yaml.safe_dump({"filter": section})
+    zenoh_file = tmp_path / "patient.json5"
+    zenoh_file.write_text(ZENOH_PATIENT + "\n")
+    return yaml.safe_dump({"filter": section, "zenoh": {"config_file": str(zenoh_file)}})
 
 
 def count(db: Path, sql: str) -> int:
@@ -56,16 +68,39 @@ def count(db: Path, sql: str) -> int:
         conn.close()
 
 
+def describe(db: Path) -> str:
+    """What the recording holds per stream: seq count, first and last seq (for failures)."""
+    conn = sqlite3.connect(db, timeout=5)
+    rows = conn.execute(
+        "SELECT stream, COUNT(*), MIN(seq), MAX(seq) FROM frames WHERE tracker='sim' "
+        "GROUP BY stream"
+    ).fetchall()
+    conn.close()
+    return f"recorded (stream, frames, first seq, last seq): {rows}"
+
+
 @pytest.mark.parametrize("seed", [7])
 def test_paper_run_through_the_real_daemon(
     start_kf_service: Callable[..., RunningService], tmp_path: Path, seed: int
 ) -> None:
-    service = start_kf_service(paper_yaml())
+    service = start_kf_service(paper_yaml(tmp_path))
     db = tmp_path / "paper.db"
     log = tmp_path / "kf-record.log"
+    # The tracker side connects to the service and to the recorder directly: a peer that
+    # hears of a subscriber only second-hand (by gossip through the service) may send
+    # its first frame before it knows, and the recorder would miss it.
+    recorder_endpoint = f"tcp/127.0.0.1:{free_port()}"
     with log.open("w") as stderr_file:
         recorder = subprocess.Popen(
-            [*command("kf-record"), "--out", str(db), "--connect", service.endpoint],
+            [
+                *command("kf-record"),
+                "--out",
+                str(db),
+                "--connect",
+                service.endpoint,
+                "--listen",
+                recorder_endpoint,
+            ],
             stdout=subprocess.DEVNULL,
             stderr=stderr_file,
         )
@@ -87,7 +122,7 @@ def test_paper_run_through_the_real_daemon(
 
         sim = subprocess.run(
             [*command("kf-sim"), "--scenario", "paper", "--truth", "--seed", str(seed),
-             "--speed", "1", "--connect", service.endpoint],
+             "--speed", "1", "--connect", service.endpoint, "--connect", recorder_endpoint],
             capture_output=True, text=True, timeout=30,
         )  # fmt: skip
         assert sim.returncode == 0, sim.stderr
@@ -96,7 +131,7 @@ def test_paper_run_through_the_real_daemon(
         assert int(sent.group(1)) == N_FRAMES
 
         in_file = "SELECT COUNT(*) FROM frames WHERE tracker='sim' AND stream='filtered'"
-        assert wait_until(lambda: count(db, in_file) == N_FRAMES, 10.0)
+        assert wait_until(lambda: count(db, in_file) == N_FRAMES, 10.0), describe(db)
         # The service raises `stale` 0.1 s after the last frame: let it reach the file.
         stale = "SELECT COUNT(*) FROM alerts WHERE tracker='sim' AND kind='stale'"
         wait_until(lambda: count(db, stale) > 0, 2.0)
@@ -111,7 +146,8 @@ def test_paper_run_through_the_real_daemon(
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     (arr,) = json.loads(result.stdout)["arrays"]
-    assert arr["frames"]["raw"] == arr["frames"]["truth"] == arr["frames"]["filtered"] == N_FRAMES
+    assert arr["frames"]["raw"] == arr["frames"]["truth"] == N_FRAMES, describe(db)
+    assert arr["frames"]["filtered"] == N_FRAMES, describe(db)
     assert arr["rejections"]["count"] == 0 and arr["seq_gaps"]["missing"] == 0
     assert arr["latency_us"]["filtered_publish"]["n"] == N_FRAMES
     assert 0 < arr["latency_us"]["filtered_publish"]["p50"] < 50_000  # clocks shared here

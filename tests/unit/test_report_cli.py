@@ -187,3 +187,34 @@ def test_plots_are_written_and_named_after_what_they_show(
     assert len(names) == 4 * 2 + 3
     for name in names:
         assert (tmp_path / "png" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_sparse_recordings_do_not_trip_the_report(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A burn-in longer than the run, an array with only alerts, one with only raw."""
+    db = tmp_path / "r.db"
+    make_recording(db, 6, n_frames=120)
+    conn = recording.open_for_writing(db)
+    only_raw = encode(RawFrame(0, T0, [RawFiducial(1, (1.0, 2.0, 3.0))]))
+    stale = encode(Alert(0, T0, "stale", True, severity="critical"))
+    messages = [
+        ("raw", "kf/raw/other/raw-only", only_raw, T0 + 1),
+        ("alerts", "kf/alerts/other/alerts-only", stale, T0 + 2),
+    ]
+    recording.write_rows(conn, RowBuilder.for_connection(conn, "kf").build(messages))
+    conn.close()
+    doc = run_json(capsys, str(db), "--burn-in", "500")
+    by_name = {a["array"]: a for a in doc["arrays"]}
+    assert by_name["a0"]["paper_table"]["frames_matched"] == 0
+    assert by_name["a0"]["paper_table"]["mean"]["raw_mse"] == [None, None, None]
+    assert by_name["raw-only"]["rejections"]["count"] is None  # no filtered stream at all
+    assert by_name["raw-only"]["paper_table"] is None
+    assert by_name["alerts-only"]["alerts"]["active_at_end"] == 1
+    assert by_name["alerts-only"]["latency_us"]["filtered_publish"]["p50"] is None
+    assert report.main([str(db), "--burn-in", "500"]) == 0
+    assert "alerts-only" in capsys.readouterr().out
+    pytest.importorskip("matplotlib")
+    assert report.main([str(db), "--array", "alerts-only", "--plots", str(tmp_path / "p")]) == 0
+    names = sorted(p.name for p in (tmp_path / "p").iterdir())
+    assert names == ["other-alerts-only-alerts.png", "other-alerts-only-latency.png"]
