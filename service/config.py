@@ -69,7 +69,7 @@ class OcclusionConfig(_Section):
     enabled: bool | None = None
     detect_window: int = Field(20, ge=2)
     clear_window: int = Field(20, ge=2)
-    on_level: PositiveFloat = 40.0
+    on_level: PositiveFloat = 30.0
     off_level: PositiveFloat = 12.0
     confirm_frames: int = Field(3, ge=1)
     clear_frames: int = Field(5, ge=1)

@@ -139,6 +139,8 @@ class MotionAdaptiveFilter:
         self.motion_stat = float("nan")
         self._slow_frames = 0
         self._settled = settings.settle_frames  # the still bank starts with the stream
+        #: Consecutive frames the still bank has been the output (0 while moving).
+        self.still_run = 0
 
     @property
     def output_bank(self) -> FilterBank:
@@ -152,6 +154,11 @@ class MotionAdaptiveFilter:
 
     def step(self, z_mm: FloatArray, dt_s: float) -> StepResult:
         """Step both banks on ``z_mm`` (N, 3) and return the output bank's result."""
+        result = self._step(z_mm, dt_s)
+        self.still_run = 0 if self.moving else self.still_run + 1
+        return result
+
+    def _step(self, z_mm: FloatArray, dt_s: float) -> StepResult:
         moving = self.moving_bank.step(z_mm, dt_s)
         s = self.settings
         if self._settled < 0:

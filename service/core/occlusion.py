@@ -116,11 +116,71 @@ def innovation_step_statistic(mean_normalised: FloatArray, count: FloatArray) ->
     return stat
 
 
+class StepTest:
+    """Windowed step test of each fiducial against the filter's own past prediction.
+
+    The filter's one-step innovations are a weak step detector: within a few frames the
+    filter follows the step and the innovations shrink. This test instead compares the
+    mean of the last ``W`` measurements with what the filter predicted for them from
+    its state *before* the window (position and velocity ``W`` frames ago), so the
+    filter's adaptation inside the window does not hide the step. The array's common
+    displacement (per-axis median over fiducials) is removed, so a slow drift of the
+    whole array is not a step of one fiducial. The statistic is
+    ``Σ_axes (dᵢ − median d)² / (R/W + σ_ref²)``: about χ², 3 dof, with no step.
+
+    Args:
+        n: fiducials.
+        window: ``W``, frames.
+        r_mm2: measurement variance per axis, mm², (3,).
+    """
+
+    def __init__(self, n: int, window: int, r_mm2: FloatArray) -> None:
+        self.window = window
+        self._r = np.asarray(r_mm2, dtype=np.float64)
+        self._z = WindowMean(n, window)
+        self._past = np.full((window + 1, n, 3, 3), np.nan)  # position, velocity, std
+        self._k = 0
+
+    def push(
+        self,
+        z_mm: FloatArray,
+        position_mm: FloatArray,
+        velocity_mm_s: FloatArray,
+        std_mm: FloatArray,
+    ) -> None:
+        """This frame's measurement (N, 3; NaN rows unseen) and the filter's output."""
+        self._z.push(z_mm)
+        self._k += 1
+        self._past[self._k % (self.window + 1)] = np.stack([position_mm, velocity_mm_s, std_mm], 1)
+
+    def clear(self, rows: BoolArray) -> None:
+        """Forget ``rows`` (their filter restarted)."""
+        self._z.clear(rows)
+        self._past[:, rows] = np.nan
+
+    def statistic(self, dt_s: float) -> FloatArray:
+        """The step statistic per fiducial, (N,); NaN where the window is not full."""
+        w = self.window
+        ref = self._past[(self._k + 1) % (w + 1)]  # the oldest: the state before the window
+        full = self._z.count >= w - 3  # a few gated frames (spikes) are allowed
+        # The window's measurements were taken 1 … W frames after the reference, so the
+        # prediction of their mean is p_ref + v_ref · dt · (W + 1) / 2.
+        d = self._z.mean() - (ref[:, 0] + ref[:, 1] * (dt_s * (w + 1) / 2.0))
+        d[~full] = np.nan
+        ok = np.isfinite(d).all(axis=1)
+        if int(ok.sum()) < 3:
+            return np.full(d.shape[0], np.nan)
+        common = np.median(d[ok], axis=0)
+        var = self._r / w + ref[:, 2] ** 2
+        stat: FloatArray = np.sum((d - common) ** 2 / var, axis=1)
+        return stat
+
+
 @dataclass(frozen=True)
 class LatchSettings:
     """Hysteresis of the ``occluded`` decision (levels are χ²-like, dimensionless)."""
 
-    on_level: float = 40.0
+    on_level: float = 30.0
     off_level: float = 12.0
     confirm_frames: int = 3
     clear_frames: int = 5

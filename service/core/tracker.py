@@ -30,13 +30,17 @@ from .noise import ProcessNoise
 from .occlusion import (
     LatchSettings,
     OcclusionLatch,
+    StepTest,
     WindowMean,
-    innovation_step_statistic,
     nis_gate,
 )
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+
+#: Frames a fiducial may go unmeasured (spike rejections, a missed frame) and still
+#: enter the pose fit with its predicted position.
+COAST_TRUST_FRAMES = 2
 
 
 class FiducialStatus(IntEnum):
@@ -180,6 +184,9 @@ class ArrayTracker:
         # lags a moving array: it is not gated, and with geometry it is reconstructed
         # rather than trusted until it has run ``clear_window`` frames.
         self._age = np.zeros(n, dtype=np.int64)
+        # Consecutive frames without a measurement used: a coasting filter drifts, so
+        # after ``COAST_TRUST_FRAMES`` it leaves the pose fit and is reconstructed.
+        self._unseen = np.zeros(n, dtype=np.int64)
         self.geometry = geometry
         if geometry is not None:
             if geometry.geometry_mm.shape != (n, 3):
@@ -189,7 +196,7 @@ class ArrayTracker:
             self._deletion = DeletionTest.build(geometry.geometry_mm, np.ones(n, dtype=bool))
             self._latch = OcclusionLatch(n, geometry.latch)
             self._detect = WindowMean(n, geometry.detect_window)
-            self._innov = WindowMean(n, geometry.detect_window)
+            self._steps = StepTest(n, geometry.detect_window, self.r_mm2)
             self._clear = WindowMean(n, geometry.clear_window)
             self._fre_run = 0
             self._alarm = False
@@ -209,8 +216,9 @@ class ArrayTracker:
         self._age[rows] = 0
         if self.geometry is not None:
             self._latch.drop(rows)
-            for window in (self._detect, self._innov, self._clear):
+            for window in (self._detect, self._clear):
                 window.clear(rows)
+            self._steps.clear(rows)
 
     def step(self, z_mm: FloatArray, dt_s: float) -> TrackResult:
         """Track one frame: ``z_mm`` (N, 3) mm with NaN rows for unseen fiducials."""
@@ -240,6 +248,7 @@ class ArrayTracker:
         status[~live] = FiducialStatus.LOST
         moving = self.adaptive is not None and self.adaptive.moving
         self._age = np.where(live, self._age + 1, 0)
+        self._unseen = np.where(result.updated, 0, self._unseen + 1)
         if self.geometry is None:
             return TrackResult(
                 position_mm=result.position_mm,
@@ -249,7 +258,7 @@ class ArrayTracker:
                 status=status,
                 moving=moving,
             )
-        return self._with_geometry(self.geometry, z_mm, result, status, live, moving)
+        return self._with_geometry(self.geometry, z_mm, dt_s, result, status, live, moving)
 
     # -- geometry: occlusion, pose, reconstruction ----------------------------------------
 
@@ -257,6 +266,7 @@ class ArrayTracker:
         self,
         settings: GeometrySettings,
         z_mm: FloatArray,
+        dt_s: float,
         result: StepResult,
         status: NDArray[np.int8],
         live: BoolArray,
@@ -267,13 +277,14 @@ class ArrayTracker:
         self._push_detection(g, z_mm, result, seen)
         geo_levels = self._deletion_levels()
         if not self._latch.latched.any():
-            candidate, level, by_geometry = self._candidate(moving, geo_levels)
+            candidate, level, by_geometry = self._candidate(moving, geo_levels, dt_s)
             self._latch.update_raise(candidate, level)
             if self._latch.latched.any():
                 self._clear.clear(np.ones(self.n, dtype=bool))
                 self._raised_by_geometry = by_geometry
         latched = self._latch.latched.copy()
         trusted = live & ~latched & (self._age > settings.clear_window)
+        trusted &= self._unseen <= COAST_TRUST_FRAMES
         fit = self._fitter.fit(result.position_mm, trusted)
         untrusted = ~trusted | ~seen
         shift = np.full(self.n, np.nan)
@@ -364,7 +375,7 @@ class ArrayTracker:
                 raw_residual = z_mm - map_geometry(fit, g)
                 residual = (raw_residual / self._sigma) @ fit.rotation
         self._detect.push(residual)
-        self._innov.push(result.innovation_mm / np.sqrt(result.innovation_var_mm2))
+        self._steps.push(z_mm, result.position_mm, result.velocity_mm_s, result.std_mm)
 
     def _deletion_levels(self) -> FloatArray | None:
         """The deletion statistic of every fiducial over the window (χ², 3 dof), or None."""
@@ -376,7 +387,7 @@ class ArrayTracker:
         return levels
 
     def _candidate(
-        self, moving: bool, geo_levels: FloatArray | None
+        self, moving: bool, geo_levels: FloatArray | None, dt_s: float
     ) -> tuple[int | None, float, bool]:
         """The fiducial that best explains the windowed residuals, its statistic, and
         whether geometry (rather than the innovations alone) named it.
@@ -388,9 +399,7 @@ class ArrayTracker:
         motion onsets also move innovations, and unless every other fiducial is quiet.
         """
         assert self.geometry is not None
-        jump = np.nan_to_num(
-            innovation_step_statistic(self._innov.mean(), self._innov.count), nan=0.0
-        )
+        jump = np.nan_to_num(self._steps.statistic(dt_s), nan=0.0)
         best: int | None = None
         best_level = 0.0
         by_geometry = False
@@ -401,7 +410,12 @@ class ArrayTracker:
                 best = int(ties[np.argmax(jump[ties])])
             best_level = float(geo_levels[best])
             by_geometry = True
-        if not moving and self._innov.count.min() >= self._innov.window // 2:
+        # The step test trusts the filter's past state: not while moving, nor in the
+        # first frames after the still model took over again (a restarted bank).
+        calm = not moving and (
+            self.adaptive is None or self.adaptive.still_run >= 2 * self._steps.window
+        )
+        if calm:
             loudest = int(np.argmax(jump))
             others = np.delete(jump, loudest)
             quiet = others.max(initial=0.0) < self.geometry.latch.off_level

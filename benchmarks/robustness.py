@@ -1,0 +1,252 @@
+"""Robustness figures: the simulator's scenarios through the pure ArrayTracker.
+
+Prints one table (median and worst over seeds where it says so):
+
+* MSE on the paper's dataset (worst of the 24 cells, median over seeds) for the paper
+  configuration and the default;
+* hand-held motion: 3D RMS and max error of every model;
+* occlusion of each fiducial (still and hand-held, 0.3/0.5/1.0 mm, random directions):
+  detection and clearing delays, wrong names, spikes reaching the output;
+* false ``occluded``/``geometry`` alarms per hour on nominal still and hand-held streams;
+* reconstruction RMS of a covered fiducial and of one missing for 2 s on a moving array.
+
+Run: ``.venv/bin/python benchmarks/robustness.py [--seeds N]`` (default 3, ~3 minutes on an idle 2-core machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kf_clients.sim.scenarios import generator, motion, occlusion, paper
+from kf_clients.sim.scenarios.base import Scenario
+from kf_service.assembly import build_tracker
+from kf_service.config import ArrayConfig, FilterConfig, ServiceConfig
+from kf_service.core.tracker import ArrayTracker, FiducialStatus, TrackResult
+
+BURN_IN = paper.BURN_IN_FRAMES
+MODELS: dict[str, dict[str, object]] = {
+    "paper (q=1e-6)": {"model": "paper"},
+    "white jerk 1e4": {"model": "white_jerk", "q_jerk_mm2_s5": 1e4},
+    "white jerk 1e5": {"model": "white_jerk", "q_jerk_mm2_s5": 1e5},
+    "adaptive (default)": {},
+}
+
+
+def config(filter_section: dict[str, object], geometry_mm: np.ndarray | None) -> ServiceConfig:
+    """A configuration with the given filter section and, optionally, the array's geometry."""
+    arrays = ()
+    if geometry_mm is not None:
+        fiducials = {i + 1: tuple(map(float, row)) for i, row in enumerate(geometry_mm)}
+        arrays = (ArrayConfig(name="array", fiducials=fiducials),)  # type: ignore[arg-type]
+    return ServiceConfig(filter=FilterConfig.model_validate(filter_section), arrays=arrays)
+
+
+def run(tracker: ArrayTracker, scenario: Scenario) -> list[TrackResult]:
+    """Every frame of ``scenario`` through ``tracker`` (unsent frames skipped, dt kept)."""
+    out = []
+    last = -1
+    for k in range(scenario.n_frames):
+        if not scenario.frame_sent[k]:
+            continue
+        dt = (k - last) / scenario.rate_hz if last >= 0 else 1.0
+        out.append(tracker.step(scenario.raw_mm[k], dt))
+        last = k
+    return out
+
+
+def positions(results: list[TrackResult]) -> np.ndarray:
+    return np.array([r.position_mm for r in results])
+
+
+@dataclass
+class Occlusions:
+    """Occlusion outcomes collected over runs."""
+
+    raise_delays: list[float] = field(default_factory=list)
+    clear_delays: list[float] = field(default_factory=list)
+    wrong_names: int = 0
+    missed: int = 0
+    spike_leaks: int = 0
+    runs: int = 0
+    covered_sq: list[float] = field(default_factory=list)
+
+
+def occlusion_outcome(sc: Scenario, results: list[TrackResult], acc: Occlusions) -> None:
+    label, first, end = sc.events[0]
+    row = int(label.split(":")[1]) - 1
+    occ = np.array([r.occluded for r in results])
+    acc.runs += 1
+    others = np.delete(occ, row, axis=1)
+    acc.wrong_names += int(others.any())
+    raised = np.flatnonzero(occ[first:end, row])
+    if raised.size == 0:
+        acc.missed += 1
+        return
+    acc.raise_delays.append(float(raised[0]))
+    cleared = np.flatnonzero(~occ[end:, row])
+    acc.clear_delays.append(float(cleared[0]) if cleared.size else float("inf"))
+    pos = positions(results)
+    err = np.linalg.norm(pos - sc.truth_mm, axis=2)
+    # A spike reaching the output: an error of more than 2 mm on the spike frames.
+    for k in (first, end):
+        if k < sc.n_frames and err[k, row] > 2.0:
+            acc.spike_leaks += 1
+    start = first + int(raised[0])
+    acc.covered_sq.extend((err[start:end, row] ** 2).tolist())
+
+
+def alarms(results: list[TrackResult]) -> tuple[int, int]:
+    """Raises of ``occluded`` (any fiducial) and of ``geometry`` in a nominal stream."""
+    occ = np.array([r.occluded for r in results]).astype(int)
+    geo = np.array([r.geometry_alarm for r in results]).astype(int)
+    occ_raises = int((np.diff(occ, axis=0, prepend=0) == 1).sum())
+    geo_raises = int((np.diff(geo, prepend=0) == 1).sum())
+    return occ_raises, geo_raises
+
+
+def fmt(values: list[float]) -> str:
+    if not values:
+        return "n/a"
+    return f"{np.median(values):.0f} / {np.max(values):.0f}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=3, help="seeds per case (default 3)")
+    parser.add_argument("--nominal-s", type=float, default=60.0, help="nominal stream length")
+    args = parser.parse_args()
+    seeds = range(args.seeds)
+    t0 = time.perf_counter()
+    rows: list[tuple[str, str]] = []
+
+    # Paper dataset: worst cell of the per-cell median MSE.
+    for name, section in (("paper config", {"model": "paper"}), ("default config", {})):
+        cells = []
+        for seed in seeds:
+            sc = paper.generate(seed)
+            err = positions(run(build_tracker(config(section, None), "x", [1, 2, 3, 4]), sc))
+            cells.append(((err - sc.truth_mm)[BURN_IN:] ** 2).mean(axis=0))
+        med = np.median(cells, axis=0)
+        rows.append(
+            (f"paper data MSE, {name}", f"worst cell {med.max():.2e} mm², mean {med.mean():.2e}")
+        )
+
+    # Hand-held motion: every model.
+    motion_runs = [motion.generate(seed, duration_s=args.nominal_s) for seed in seeds]
+    for name, section in MODELS.items():
+        rms, worst = [], []
+        for sc in motion_runs:
+            err = positions(run(build_tracker(config(section, None), "x", [1, 2, 3, 4]), sc))
+            e = np.linalg.norm(err - sc.truth_mm, axis=2)[BURN_IN:]
+            rms.append(float(np.sqrt((e**2).mean())))
+            worst.append(float(e.max()))
+        rows.append(
+            (
+                f"motion 3D error, {name}",
+                f"RMS {np.median(rms):.3f} mm (worst {max(rms):.3f}), max {max(worst):.2f} mm",
+            )
+        )
+
+    # False alarms on nominal still and hand-held streams with the default + geometry.
+    still_make: Callable[..., Scenario]
+    try:
+        still_make = generator("static")
+    except ImportError:
+        print("note: static scenario missing; using a cover-free occlusion stream")
+        still_make = occlusion.generate
+    hours = 0.0
+    occ_alarms = geo_alarms = 0
+    for seed in seeds:
+        for sc in (
+            still_make(seed=seed, duration_s=args.nominal_s),
+            motion_runs[seed % len(motion_runs)],
+        ):
+            results = run(build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4]), sc)
+            a, b = alarms(results)
+            occ_alarms += a
+            geo_alarms += b
+            hours += sc.n_frames / sc.rate_hz / 3600.0
+    rows.append(
+        (
+            "false alarms (still + hand-held)",
+            f"occluded {occ_alarms}, geometry {geo_alarms} in {hours * 60:.0f} min "
+            f"({(occ_alarms + geo_alarms) / hours:.1f}/h)",
+        )
+    )
+
+    # Occlusion of each fiducial, magnitudes, still and moving, random directions.
+    for moving in (False, True):
+        for shift in (0.3, 0.5, 1.0):
+            acc = Occlusions()
+            for fid in (1, 2, 3, 4):
+                for seed in seeds:
+                    sc = occlusion.generate(seed, fiducial=fid, shift_mm=shift, moving=moving)
+                    tracker = build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4])
+                    occlusion_outcome(sc, run(tracker, sc), acc)
+            where = "hand-held" if moving else "still"
+            rows.append(
+                (
+                    f"occlusion {shift} mm, {where} ({acc.runs} runs)",
+                    f"raise {fmt(acc.raise_delays)} fr, clear {fmt(acc.clear_delays)} fr "
+                    f"(median/worst); missed {acc.missed}, wrong name {acc.wrong_names}, "
+                    f"spikes out {acc.spike_leaks}, covered RMS "
+                    f"{np.sqrt(np.mean(acc.covered_sq)) if acc.covered_sq else float('nan'):.3f}",
+                )
+            )
+
+    # Covered-fiducial reconstruction per fiducial (0.5 mm, both still and moving).
+    for fid in (1, 2, 3, 4):
+        parts = []
+        for moving in (False, True):
+            acc = Occlusions()
+            for seed in seeds:
+                sc = occlusion.generate(seed, fiducial=fid, moving=moving)
+                tracker = build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4])
+                occlusion_outcome(sc, run(tracker, sc), acc)
+            rms = np.sqrt(np.mean(acc.covered_sq)) if acc.covered_sq else float("nan")
+            parts.append(f"{'hand-held' if moving else 'still'} {rms:.3f}")
+        rows.append((f"covered fiducial {fid} RMS (0.5 mm)", " mm, ".join(parts) + " mm"))
+
+    # A fiducial missing for 2 s on a moving array.
+    for fid in (1, 2, 3, 4):
+        sq = []
+        for seed in seeds:
+            sc = occlusion.generate(seed, fiducial=fid, moving=True, hidden=True)
+            _, first, end = sc.events[0]
+            results = run(build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4]), sc)
+            status = np.array([r.status[fid - 1] for r in results[first:end]])
+            assert (status == FiducialStatus.RECONSTRUCTED).all()
+            err = np.linalg.norm(positions(results) - sc.truth_mm, axis=2)[first:end, fid - 1]
+            sq.extend((err**2).tolist())
+        rows.append((f"missing fiducial {fid}, 2 s hand-held", f"RMS {np.sqrt(np.mean(sq)):.3f} mm"))
+
+    # Dropout, if the simulator engineer's scenario is there.
+    try:
+        make_dropout = generator("dropout")
+    except ImportError:
+        print("note: dropout scenario missing; skipped")
+    else:
+        rms = []
+        for seed in seeds:
+            sc = make_dropout(seed=seed)
+            results = run(build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4]), sc)
+            truth = sc.truth_mm[sc.frame_sent]
+            pos = positions(results)
+            ok = np.isfinite(pos).all(axis=2)
+            e = np.linalg.norm(np.where(ok[..., None], pos - truth, 0.0), axis=2)[BURN_IN:]
+            rms.append(float(np.sqrt((e[ok[BURN_IN:]] ** 2).mean())))
+        rows.append(("dropout, default + geometry", f"RMS {np.median(rms):.3f} mm"))
+
+    width = max(len(name) for name, _ in rows)
+    print(f"robustness over {args.seeds} seeds ({time.perf_counter() - t0:.0f} s)")
+    for name, value in rows:
+        print(f"{name:<{width}}  {value}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,128 @@
+"""ArrayTracker frame by frame: gate, occlusion naming, pose, reconstruction, config."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kf_clients.sim.scenarios import motion, occlusion, paper
+from kf_service.assembly import build_tracker
+from kf_service.config import ArrayConfig, FilterConfig, ServiceConfig
+from kf_service.core import FilterBank, PaperNoise
+from kf_service.core.tracker import ArrayTracker, FiducialStatus, TrackResult
+
+IDS = [1, 2, 3, 4]
+GEOMETRY = paper.PAPER_FIDUCIALS_MM - paper.PAPER_FIDUCIALS_MM.mean(axis=0)
+
+
+def with_geometry(section: dict[str, object] | None = None) -> ServiceConfig:
+    fiducials = {i + 1: (float(x), float(y), float(z)) for i, (x, y, z) in enumerate(GEOMETRY)}
+    return ServiceConfig(
+        filter=FilterConfig.model_validate(section or {}),
+        arrays=(ArrayConfig(name="array", fiducials=fiducials),),  # type: ignore[arg-type]
+    )
+
+
+def run(tracker: ArrayTracker, raw: np.ndarray) -> list[TrackResult]:
+    return [tracker.step(z, 0.005 if k else 1.0) for k, z in enumerate(raw)]
+
+
+def test_paper_model_is_exactly_the_filter_bank() -> None:
+    cfg = with_geometry({"model": "paper"})
+    tracker = build_tracker(cfg, "array", IDS)
+    assert tracker.gate is None and tracker.geometry is None and tracker.adaptive is None
+    sc = paper.generate(3)
+    bank = FilterBank(4, PaperNoise(1e-6), (0.0225, 0.0225, 0.0441))
+    for k, z in enumerate(sc.raw_mm):
+        dt = 0.005 if k else 1.0
+        np.testing.assert_array_equal(tracker.step(z, dt).position_mm, bank.step(z, dt).position_mm)
+
+
+def test_default_config_is_adaptive_with_gate_and_geometry() -> None:
+    cfg = with_geometry()
+    assert cfg.filter.model == "adaptive" and cfg.filter.gate_on and cfg.filter.occlusion_on
+    tracker = build_tracker(cfg, "array", IDS)
+    assert tracker.adaptive is not None and tracker.gate is not None
+    assert tracker.geometry is not None
+    np.testing.assert_array_equal(tracker.geometry.geometry_mm, GEOMETRY)
+    # An unknown array, or an id the geometry lacks: fiducial by fiducial.
+    assert build_tracker(cfg, "other", IDS).geometry is None
+    assert build_tracker(cfg, "array", [1, 2, 3, 9]).geometry is None
+
+
+def test_geometry_rows_follow_the_pipelines_row_order() -> None:
+    tracker = build_tracker(with_geometry(), "array", [3, 1, 4, 2])
+    assert tracker.geometry is not None
+    np.testing.assert_array_equal(tracker.geometry.geometry_mm, GEOMETRY[[2, 0, 3, 1]])
+
+
+@pytest.mark.parametrize(("fiducial", "seed"), [(2, 1), (3, 2), (4, 1)])
+def test_covered_fiducial_is_named_rejected_at_spikes_and_reconstructed(
+    fiducial: int, seed: int
+) -> None:
+    sc = occlusion.generate(seed, fiducial=fiducial, shift_mm=0.5)
+    results = run(build_tracker(with_geometry(), "array", IDS), sc.raw_mm)
+    _, first, end = sc.events[0]
+    row = fiducial - 1
+    occ = np.array([r.occluded for r in results])
+    assert not np.delete(occ, row, axis=1).any()
+    raised = int(np.flatnonzero(occ[first:, row])[0])
+    assert raised <= 25
+    cleared = int(np.flatnonzero(~occ[end:, row])[0])
+    assert cleared <= 50
+    assert results[first].status[row] == FiducialStatus.REJECTED
+    shift = results[first + 100].occlusion_shift_mm
+    assert shift is not None and shift[row] == pytest.approx(0.5, abs=0.2)
+    covered = np.array([r.position_mm[row] for r in results[first + raised : end]])
+    status = np.array([r.status[row] for r in results[first + raised : end]])
+    assert (status == FiducialStatus.RECONSTRUCTED).all()
+    err = np.linalg.norm(covered - sc.truth_mm[first + raised : end, row], axis=1)
+    # Fiducials 3 and 4 meet the 0.15 mm target; fiducial 2 is reconstructed from a
+    # thin triangle (1, 3, 4) that magnifies the others' errors (docs/robustness.md).
+    assert np.sqrt((err**2).mean()) < (0.3 if fiducial == 2 else 0.15)
+    pose = results[first + 100].pose
+    assert pose is not None and not pose.used[row] and pose.used.sum() == 3
+
+
+def test_missing_fiducial_is_reconstructed_with_finite_values() -> None:
+    sc = occlusion.generate(0, fiducial=4, hidden=True)
+    tracker = build_tracker(with_geometry(), "array", IDS)
+    _, first, end = sc.events[0]
+    for k, z in enumerate(sc.raw_mm):
+        result = tracker.step(z, 0.005 if k else 1.0)
+        if k == first + 60:
+            tracker.reset(np.array([False, False, False, True]))  # the pipeline's "lost"
+        if first + 3 <= k < end:
+            assert result.status[3] == FiducialStatus.RECONSTRUCTED
+            assert np.isfinite(result.position_mm[3]).all()
+            assert np.isfinite(result.velocity_mm_s[3]).all()
+            assert np.isfinite(result.std_mm[3]).all()
+            assert np.linalg.norm(result.position_mm[3] - sc.truth_mm[k, 3]) < 0.3
+
+
+def test_pose_needs_three_trusted_fiducials() -> None:
+    tracker = build_tracker(with_geometry(), "array", IDS)
+    raw = np.broadcast_to(paper.PAPER_FIDUCIALS_MM, (60, 4, 3)).copy()
+    raw[:, 2:] = np.nan
+    assert all(r.pose is None for r in run(tracker, raw))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_no_false_alarm_on_a_hand_held_stream(seed: int) -> None:
+    sc = motion.generate(seed, duration_s=20.0)
+    results = run(build_tracker(with_geometry(), "array", IDS), sc.raw_mm)
+    assert not any(r.occluded is not None and r.occluded.any() for r in results)
+    assert not any(r.geometry_alarm for r in results)
+    assert all(r.pose is not None for r in results[30:])
+
+
+def test_geometry_alarm_when_the_array_is_bent() -> None:
+    tracker = build_tracker(with_geometry(), "array", IDS)
+    raw = np.broadcast_to(paper.PAPER_FIDUCIALS_MM, (200, 4, 3)).copy()
+    raw[100:, 0] += np.array([3.0, 0.0, 0.0])  # far beyond fre_max_mm = 0.5
+    results = run(tracker, raw)
+    assert not any(r.geometry_alarm for r in results[:100])
+    # Either the fiducial is named (and the rest fits) or the fit stays bad: here the
+    # deletion test names fiducial 1, so the trusted fit is clean again.
+    assert results[-1].occluded is not None and results[-1].occluded[0]
+    assert results[-1].pose is not None and results[-1].pose.fre_mm < 0.1
