@@ -51,6 +51,8 @@ NOISE_STD_MM = np.sqrt(R_MM2)
 WARM_UP_FRAMES = 6000
 #: Agreement required between the bank and each baseline (relative to the scale).
 TOLERANCE = 1e-9
+#: Relative alternation of the frame interval for the general-step measurement.
+JITTER = 1e-6
 
 
 def frame_stream(n: int, n_frames: int, seed: int) -> FloatArray:
@@ -130,9 +132,13 @@ class Baselines:
 def runners(bank: FilterBank, frames: FloatArray) -> tuple[dict[str, Runner], Baselines]:
     """``run(first, count)`` per method, each filtering ``frames[first:first+count]``.
 
-    The baselines start from ``bank``'s state; the bank itself is stepped in place.
+    The baselines start from ``bank``'s state; the bank itself is stepped in place. A
+    copy of it (``bank, jittered dt``) is stepped with a frame interval that alternates
+    by ``JITTER`` (5 ns): a tracker whose timestamps jitter never lets the gain freeze,
+    so this is the bank's general step on every frame, the worst case for the daemon.
     """
     fp, tb = filterpy_filters(bank), textbook_filters(bank)
+    jittered = copy.deepcopy(bank)
 
     def run_filterpy(first: int, count: int) -> None:
         for k in range(first, first + count):
@@ -152,10 +158,18 @@ def runners(bank: FilterBank, frames: FloatArray) -> tuple[dict[str, Runner], Ba
         for k in range(first, first + count):
             step(frames[k], DT_S)
 
+    def run_jittered(first: int, count: int) -> None:
+        step = jittered.step
+        for k in range(first, first + count):
+            step(frames[k], DT_S * (1.0 + JITTER * (k % 2)))
+        if jittered._steady is not None:
+            raise RuntimeError("the jittered bank froze its gain: it was meant not to")
+
     methods: dict[str, Runner] = {
         "filterpy": run_filterpy,
         "numpy 9×9": run_textbook,
         "bank": run_bank,
+        "bank, jittered dt": run_jittered,
     }
     return methods, Baselines(fp, tb)
 
@@ -262,23 +276,22 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         "| N | filterpy µs/fid | numpy 9×9 µs/fid | bank µs/fid | bank µs/frame "
-        "| numpy 9×9 vs filterpy | bank vs filterpy |"
+        "| numpy 9×9 vs filterpy | bank vs filterpy | bank, jittered dt µs/frame "
+        "| jittered vs filterpy |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     worst = 0.0
     for n in args.sizes:
         times, disagreement = bench_size(n, args.repeats, args.target_ms / 1e3, args.seed)
         worst = max(worst, disagreement)
-        fp, tb, bank = (statistics.median(times[k]) for k in ("filterpy", "numpy 9×9", "bank"))
-        tb_ratio = statistics.median(
-            f / t for f, t in zip(times["filterpy"], times["numpy 9×9"], strict=True)
-        )
-        bank_ratio = statistics.median(
-            f / b for f, b in zip(times["filterpy"], times["bank"], strict=True)
+        fp, tb, bank, jit = (statistics.median(t) for t in times.values())
+        tb_ratio, bank_ratio, jit_ratio = (
+            statistics.median(f / t for f, t in zip(times["filterpy"], times[name], strict=True))
+            for name in ("numpy 9×9", "bank", "bank, jittered dt")
         )
         print(
             f"| {n} | {fp / n:.2f} | {tb / n:.2f} | {bank / n:.3f} | {bank:.2f} "
-            f"| {tb_ratio:.2f}× | {bank_ratio:.0f}× |",
+            f"| {tb_ratio:.2f}× | {bank_ratio:.0f}× | {jit:.1f} | {jit_ratio:.0f}× |",
             flush=True,
         )
     print(

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,6 +49,8 @@ MERGE_RTOL = 1e-13
 _UNINITIALISED = -1
 #: Columns of the steady step's buffer: state (9), z (3), y (3), S⁻¹ y (3).
 _WIDTH = 18
+#: Distinct frame intervals whose (A, Q) blocks are kept.
+_BLOCK_CACHE_SIZE = 16
 
 
 def _row_dot_einsum(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -123,6 +125,9 @@ class FilterBank:
         self._dt_cached = math.nan
         self._a = np.eye(3)
         self._q = np.zeros((3, 3))
+        # (A, Q) of the last few distinct dt: a tracker's timestamps jitter between a
+        # handful of intervals, and building the two blocks costs more than a lookup.
+        self._blocks: dict[float, tuple[FloatArray, FloatArray]] = {}
         self._all_live = n == 0
         self._steady: _SteadyGain | None = None
 
@@ -140,6 +145,7 @@ class FilterBank:
         if noise != self.noise:
             self.noise = noise
             self._dt_cached = math.nan  # recompute Q, and leave the frozen steady gain
+            self._blocks.clear()
 
     @property
     def x(self) -> FloatArray:
@@ -174,8 +180,12 @@ class FilterBank:
         if not dt_s > 0.0:
             raise ValueError("dt_s must be positive")
         if dt_s != self._dt_cached:
-            self._a = transition_block(dt_s)
-            self._q = self.noise.q_block(dt_s)
+            blocks = self._blocks.get(dt_s)
+            if blocks is None:
+                if len(self._blocks) >= _BLOCK_CACHE_SIZE:
+                    self._blocks.clear()
+                blocks = self._blocks[dt_s] = (transition_block(dt_s), self.noise.q_block(dt_s))
+            self._a, self._q = blocks
             self._dt_cached = dt_s
             self._steady = None
         pg_before = self.pg
@@ -228,16 +238,12 @@ class FilterBank:
         # The last steady result handed out views of this buffer; updating it in place
         # would rewrite that result under its holder's feet.
         self._w = self._w.copy()
-        # x⁻_k = A x_{k-1}   (per axis; uninitialised rows stay NaN)
-        self.x[...] = self.x @ a.T
+        x = self.x
+        # x⁻_k = A x_{k-1}   (per axis; uninitialised rows stay NaN; ``dot`` treats the
+        # stack as one (3N, 3) BLAS product, cheaper than ``@`` over N small matrices)
+        x[...] = x.dot(a.T)
         # P⁻_k = A P_{k-1} Aᵀ + Q
         pg_prior = a @ self.pg @ a.T + q
-
-        # Any non-finite coordinate means not seen: an inf must never enter a state.
-        seen = np.isfinite(z_mm).all(axis=1)
-        live = self.group != _UNINITIALISED
-        upd = seen & live
-        start = seen & ~live
         # S = H P⁻ Hᵀ + R   (scalar per axis: H picks the position of each block)
         s_g = pg_prior[:, :, 0, 0] + self.r_mm2
         # K = P⁻ Hᵀ S⁻¹    (a 3-vector per axis)
@@ -245,39 +251,81 @@ class FilterBank:
         # P = (I − K H) P⁻  = P⁻ − K (H P⁻): a rank-one downdate, symmetric by construction
         pg_post = pg_prior - k_g[:, :, :, None] * pg_prior[:, :, None, 0, :]
 
-        innovation = np.full((n, 3), np.nan)
-        s_rows = np.full((n, 3), np.nan)
-        if upd.any():
-            g = self.group[upd]
+        # Any non-finite coordinate means not seen: an inf must never enter a state.
+        seen = cast(BoolArray, np.isfinite(z_mm).all(axis=1))
+        if self._all_live and seen.all():
+            # Every filter takes its measurement (the usual frame before the gain has
+            # frozen, or with a jittering dt): no masks, and the groups stay as they are.
+            group = self.group
             # y = z − H x⁻
-            y = z_mm[upd] - self.x[upd, :, 0]
+            innovation = z_mm - x[:, :, 0]
             # x = x⁻ + K y
-            self.x[upd] = self.x[upd] + k_g[g] * y[:, :, None]
-            innovation[upd] = y
-            s_rows[upd] = s_g[g]
-        # NIS = yᵀ S⁻¹ y  (S diagonal across axes)
-        nis = np.sum(innovation * innovation / s_rows, axis=1)
-
-        self._regroup(upd, live & ~seen, start, pg_post, pg_prior)
-        if start.any():
-            # x_0 = [z, 0, 0] per axis, P_0 = the configured diagonal
-            self.x[start] = 0.0
-            self.x[start, :, 0] = z_mm[start]
+            x += k_g[group] * innovation[:, :, None]
+            s_rows = s_g[group]
+            self.pg = pg_post
+            if pg_post.shape[0] > 1:
+                self._merge_groups()
+                self._after_regroup()
+            updated, started = seen, np.zeros(n, dtype=np.bool_)
+        else:
+            innovation, s_rows, updated, started = self._update_masked(
+                z_mm, seen, k_g, s_g, pg_post, pg_prior
+            )
+        # NIS = yᵀ S⁻¹ y  (S diagonal across axes; NaN where not updated)
+        nis = _row_dot(innovation, innovation / s_rows)
 
         # var(p) is P[0, 0] of each axis block
-        live = self.group != _UNINITIALISED
-        std = np.full((n, 3), np.nan)
-        std[live] = np.sqrt(self.pg[self.group[live], :, 0, 0])
+        if self._all_live:
+            std = np.sqrt(self.pg[self.group, :, 0, 0])
+        else:
+            live = self.group != _UNINITIALISED
+            std = np.full((n, 3), np.nan)
+            std[live] = np.sqrt(self.pg[self.group[live], :, 0, 0])
         return StepResult(
-            position_mm=self.x[:, :, 0].copy(),
-            velocity_mm_s=self.x[:, :, 1].copy(),
+            position_mm=x[:, :, 0].copy(),
+            velocity_mm_s=x[:, :, 1].copy(),
             std_mm=std,
             innovation_mm=innovation,
             innovation_var_mm2=s_rows,
             nis=nis,
-            updated=upd,
-            initialised=start,
+            updated=updated,
+            initialised=started,
         )
+
+    def _update_masked(
+        self,
+        z_mm: FloatArray,
+        seen: BoolArray,
+        k_g: FloatArray,
+        s_g: FloatArray,
+        pg_post: FloatArray,
+        pg_prior: FloatArray,
+    ) -> tuple[FloatArray, FloatArray, BoolArray, BoolArray]:
+        """The update when some rows coast or start: (innovation, S, updated, started).
+
+        ``x`` already holds the prediction; ``k_g``, ``s_g``, ``pg_post`` and ``pg_prior``
+        are per group. Rows that coast or start have NaN innovation and S.
+        """
+        x = self.x
+        live = self.group != _UNINITIALISED
+        upd = seen & live
+        start = seen & ~live
+        innovation = np.full((self.n, 3), np.nan)
+        s_rows = np.full((self.n, 3), np.nan)
+        if upd.any():
+            g = self.group[upd]
+            # y = z − H x⁻
+            y = z_mm[upd] - x[upd, :, 0]
+            # x = x⁻ + K y
+            x[upd] = x[upd] + k_g[g] * y[:, :, None]
+            innovation[upd] = y
+            s_rows[upd] = s_g[g]
+        self._regroup(upd, live & ~seen, start, pg_post, pg_prior)
+        if start.any():
+            # x_0 = [z, 0, 0] per axis, P_0 = the configured diagonal
+            x[start] = 0.0
+            x[start, :, 0] = z_mm[start]
+        return innovation, s_rows, upd, start
 
     # -- covariance-group bookkeeping -------------------------------------------------
 
