@@ -7,6 +7,7 @@ turns the file into the paper's table, which the test recomputes from the record
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import signal
@@ -134,7 +135,11 @@ def test_paper_run_through_the_real_daemon(
         assert wait_until(lambda: count(db, in_file) == N_FRAMES, 10.0), describe(db)
         # The service raises `stale` 0.1 s after the last frame: let it reach the file.
         stale = "SELECT COUNT(*) FROM alerts WHERE tracker='sim' AND kind='stale'"
-        wait_until(lambda: count(db, stale) > 0, 2.0)
+        assert wait_until(lambda: count(db, stale) == 1, 2.0), describe(db)
+        # The paper's stream has every fiducial in every frame: its only alert is that one.
+        only = "SELECT kind, active, seq FROM alerts WHERE tracker='sim'"
+        with contextlib.closing(sqlite3.connect(db)) as conn:
+            assert conn.execute(only).fetchall() == [("stale", 1, N_FRAMES - 1)]
     finally:
         recorder.send_signal(signal.SIGTERM)
         code = recorder.wait(timeout=10)
