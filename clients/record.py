@@ -105,6 +105,16 @@ class Recorder:
                 batch, stopping = self._collect()
                 if batch:
                     self._write(batch)
+            # A callback already running when the bus closed may have queued behind the
+            # stop marker: write that too rather than leave it behind.
+            late: list[Message] = []
+            while True:
+                try:
+                    late.append(self.queue.get_nowait())
+                except queue.Empty:
+                    break
+            if late:
+                self._write(late)
         except BaseException as exc:  # reported by main(); the recorder cannot go on
             self.error = exc
 
@@ -203,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         streams = _parse_streams(args.streams)
+        if args.queue_size < 1 or args.progress_s <= 0:
+            raise ValueError("--queue-size must be >= 1 and --progress-s > 0")
         conn = open_for_writing(args.out)
     except (ValueError, RecordingError, sqlite3.Error) as exc:
         print(f"kf-record: {exc}", file=sys.stderr)
