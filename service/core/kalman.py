@@ -306,20 +306,23 @@ class FilterBank:
         ``x`` already holds the prediction; ``k_g``, ``s_g``, ``pg_post`` and ``pg_prior``
         are per group. Rows that coast or start have NaN innovation and S.
         """
-        x = self.x
-        live = self.group != _UNINITIALISED
+        x, group = self.x, self.group
+        live = group != _UNINITIALISED
         upd = seen & live
         start = seen & ~live
-        innovation = np.full((self.n, 3), np.nan)
-        s_rows = np.full((self.n, 3), np.nan)
+        not_updated = ~upd[:, None]
         if upd.any():
-            g = self.group[upd]
-            # y = z − H x⁻
-            y = z_mm[upd] - x[upd, :, 0]
+            # y = z − H x⁻, set to 0 where the filter does not update so that K y below
+            # leaves those rows exactly as predicted (uninitialised rows stay NaN). The
+            # group of an uninitialised row (-1) picks some group's K: multiplied by 0.
+            y = np.where(not_updated, 0.0, z_mm - x[:, :, 0])
             # x = x⁻ + K y
-            x[upd] = x[upd] + k_g[g] * y[:, :, None]
-            innovation[upd] = y
-            s_rows[upd] = s_g[g]
+            x += k_g[group] * y[:, :, None]
+            innovation = np.where(not_updated, np.nan, y)
+            s_rows = np.where(not_updated, np.nan, s_g[group])
+        else:
+            innovation = np.full((self.n, 3), np.nan)
+            s_rows = np.full((self.n, 3), np.nan)
         self._regroup(upd, live & ~seen, start, pg_post, pg_prior)
         if start.any():
             # x_0 = [z, 0, 0] per axis, P_0 = the configured diagonal
@@ -341,24 +344,38 @@ class FilterBank:
 
         Rows of one group that all updated (or all coasted) stay together; a group
         whose rows did different things splits in two; started rows form a new group
-        holding ``P0``.
+        holding ``P0``. Without a split or a start the groups keep their rows, which
+        spares the relabelling.
         """
         n_groups = pg_prior.shape[0]
-        if not coast.any() and not start.any():
-            self.pg = pg_post  # every live filter took its measurement: groups unchanged
-        else:
-            # Candidates: [0, G) updated copies, [G, 2G) coasted copies, 2G a fresh start.
-            p0_axes = np.broadcast_to(self.p0, (1, 3, 3, 3))
-            candidates = np.concatenate([pg_post, pg_prior, p0_axes])
-            key = np.full(self.n, _UNINITIALISED, dtype=np.intp)
-            key[upd] = self.group[upd]
-            key[coast] = self.group[coast] + n_groups
-            key[start] = 2 * n_groups
-            assigned = key >= 0
-            used, inverse = np.unique(key[assigned], return_inverse=True)
-            self.pg = candidates[used]
-            self.group = np.full(self.n, _UNINITIALISED, dtype=np.intp)
-            self.group[assigned] = inverse.reshape(-1)
+        if not start.any():
+            # Which groups had rows update, and which had rows coast.
+            upd_g = np.zeros(n_groups, dtype=np.bool_)
+            upd_g[self.group[upd]] = True
+            coast_g = np.zeros(n_groups, dtype=np.bool_)
+            coast_g[self.group[coast]] = True
+            if not (upd_g & coast_g).any():
+                # No group split (the usual case: the same fiducials missing frame after
+                # frame): each group keeps its rows, posterior or prior as its rows did.
+                self.pg = np.where(upd_g[:, None, None, None], pg_post, pg_prior)
+                # Only groups that update converge towards each other: with fewer than
+                # two, a merge cannot succeed, and skipping the check loses nothing.
+                if np.count_nonzero(upd_g) > 1:
+                    self._merge_groups()
+                self._after_regroup()
+                return
+        # Candidates: [0, G) updated copies, [G, 2G) coasted copies, 2G a fresh start.
+        p0_axes = np.broadcast_to(self.p0, (1, 3, 3, 3))
+        candidates = np.concatenate([pg_post, pg_prior, p0_axes])
+        key = np.full(self.n, _UNINITIALISED, dtype=np.intp)
+        key[upd] = self.group[upd]
+        key[coast] = self.group[coast] + n_groups
+        key[start] = 2 * n_groups
+        assigned = key >= 0
+        used, inverse = np.unique(key[assigned], return_inverse=True)
+        self.pg = candidates[used]
+        self.group = np.full(self.n, _UNINITIALISED, dtype=np.intp)
+        self.group[assigned] = inverse.reshape(-1)
         self._merge_groups()
         self._after_regroup()
 

@@ -435,3 +435,31 @@ def test_set_noise_takes_effect_on_the_next_step() -> None:
 def test_empty_bank_steps() -> None:
     result = FilterBank(0, PaperNoise(1e-6), R_MM2).step(np.zeros((0, 3)), 0.005)
     assert result.position_mm.shape == (0, 3) and result.nis.shape == (0,)
+
+
+def test_fiducial_missing_for_a_while_coasts_exactly_and_merges_back() -> None:
+    # One fiducial unseen for 50 frames: its group coasts while the others update (no
+    # split on those frames), then it is seen again and its covariance reconverges
+    # onto the others', the groups merge and the gain refreezes.
+    n = 4
+    bank, rng = converged_bank(n)
+    textbook = []
+    for i in range(n):
+        tb = TextbookFilter(bank.noise, R_MM2, P0_DIAG)
+        tb.x, tb.P = bank.x[i].reshape(9).copy(), covariance_9(bank, i)
+        textbook.append(tb)
+    groups = []
+    for k in range(1200):
+        z = rng.normal(size=(n, 3))
+        if 10 <= k < 60:
+            z[2] = np.nan
+        result = bank.step(z, 0.005)
+        groups.append(bank.pg.shape[0])
+        for i, tb in enumerate(textbook):
+            tb.step(z[i], 0.005)
+            assert tb.x is not None and tb.P is not None
+            assert state_error(bank.x[i], tb.x) <= TOLERANCE
+            assert relative_error(covariance_9(bank, i), tb.P, 0.0) <= TOLERANCE
+            assert result.updated[i] == np.isfinite(tb.nis)
+    assert set(groups[10:60]) == {2}
+    assert groups[-1] == 1 and bank._steady is not None
