@@ -10,7 +10,8 @@ Prints one table (median and worst over seeds where it says so):
 * false ``occluded``/``geometry`` alarms per hour on nominal still and hand-held streams;
 * reconstruction RMS of a covered fiducial and of one missing for 2 s on a moving array.
 
-Run: ``.venv/bin/python benchmarks/robustness.py [--seeds N]`` (default 3, ~3 minutes on an idle 2-core machine).
+Run: ``.venv/bin/python benchmarks/robustness.py [--seeds N]`` (default 3; about 3 minutes
+on an idle 2-core machine).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from kf_clients.sim.scenarios import generator, motion, occlusion, paper
 from kf_clients.sim.scenarios.base import Scenario
 from kf_service.assembly import build_tracker
 from kf_service.config import ArrayConfig, FilterConfig, ServiceConfig
+from kf_service.core import FilterBank, PaperNoise
 from kf_service.core.tracker import ArrayTracker, FiducialStatus, TrackResult
 
 BURN_IN = paper.BURN_IN_FRAMES
@@ -223,7 +225,9 @@ def main() -> None:
             assert (status == FiducialStatus.RECONSTRUCTED).all()
             err = np.linalg.norm(positions(results) - sc.truth_mm, axis=2)[first:end, fid - 1]
             sq.extend((err**2).tolist())
-        rows.append((f"missing fiducial {fid}, 2 s hand-held", f"RMS {np.sqrt(np.mean(sq)):.3f} mm"))
+        rows.append(
+            (f"missing fiducial {fid}, 2 s hand-held", f"RMS {np.sqrt(np.mean(sq)):.3f} mm")
+        )
 
     # Dropout, if the simulator engineer's scenario is there.
     try:
@@ -241,6 +245,33 @@ def main() -> None:
             e = np.linalg.norm(np.where(ok[..., None], pos - truth, 0.0), axis=2)[BURN_IN:]
             rms.append(float(np.sqrt((e[ok[BURN_IN:]] ** 2).mean())))
         rows.append(("dropout, default + geometry", f"RMS {np.median(rms):.3f} mm"))
+
+    # Step time: the default tracker with geometry against a bare FilterBank, same run.
+    sc = motion.generate(0, duration_s=20.0)
+    bank = FilterBank(4, PaperNoise(1e-6), (0.0225, 0.0225, 0.0441))
+    tracker = build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4])
+    plain = build_tracker(config({}, None), "array", [1, 2, 3, 4])
+    timings = {}
+    for name, step in (
+        ("FilterBank.step", lambda z: bank.step(z, 0.005)),
+        ("default, no geometry", lambda z: plain.step(z, 0.005)),
+        ("default + geometry", lambda z: tracker.step(z, 0.005)),
+    ):
+        ns = []
+        for z in sc.raw_mm:
+            t_start = time.perf_counter_ns()
+            step(z)
+            ns.append(time.perf_counter_ns() - t_start)
+        us = np.array(ns[200:]) / 1e3
+        timings[name] = (float(np.median(us)), float(np.percentile(us, 99)))
+    base = timings["FilterBank.step"][0]
+    for name, (median, p99) in timings.items():
+        rows.append(
+            (
+                f"step time, {name}",
+                f"median {median:.0f} µs, p99 {p99:.0f} µs ({median / base:.1f}×)",
+            )
+        )
 
     width = max(len(name) for name, _ in rows)
     print(f"robustness over {args.seeds} seeds ({time.perf_counter() - t0:.0f} s)")

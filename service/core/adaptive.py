@@ -89,7 +89,7 @@ def predict(bank: FilterBank, dt_s: float) -> Prior:
     var = np.full((bank.n, 3), np.nan)
     live = bank.initialised
     if live.any():
-        q00 = float(bank.noise.q_block(dt_s)[0, 0])
+        q00 = _q00(bank.noise, dt_s)
         # S = H A P Aᵀ Hᵀ + H Q Hᵀ + R, per group and axis
         s_group = np.einsum("i,gaij,j->ga", h, bank.pg, h) + q00 + bank.r_mm2
         var[live] = s_group[bank.group[live]]
@@ -105,6 +105,28 @@ def _median_speed(result: StepResult) -> float:
         return 0.0
     mid = len(finite) // 2
     return finite[mid] if len(finite) % 2 else 0.5 * (finite[mid - 1] + finite[mid])
+
+
+_Q00_CACHE: dict[tuple[ProcessNoise, float], float] = {}
+
+
+def _q00(noise: ProcessNoise, dt_s: float) -> float:
+    """``Q[0, 0]`` of ``noise`` over ``dt_s``, cached: the frame interval rarely changes.
+
+    The noise models are frozen dataclasses, so equal models share an entry; a model
+    that is not hashable is simply computed every time.
+    """
+    key = (noise, dt_s)
+    try:
+        value = _Q00_CACHE.get(key)
+    except TypeError:
+        return float(noise.q_block(dt_s)[0, 0])
+    if value is None:
+        if len(_Q00_CACHE) > 256:  # a stream of jittery dt must not grow it forever
+            _Q00_CACHE.clear()
+        value = float(noise.q_block(dt_s)[0, 0])
+        _Q00_CACHE[key] = value
+    return value
 
 
 class MotionAdaptiveFilter:

@@ -151,7 +151,10 @@ class StepTest:
         """This frame's measurement (N, 3; NaN rows unseen) and the filter's output."""
         self._z.push(z_mm)
         self._k += 1
-        self._past[self._k % (self.window + 1)] = np.stack([position_mm, velocity_mm_s, std_mm], 1)
+        slot = self._past[self._k % (self.window + 1)]
+        slot[:, 0] = position_mm
+        slot[:, 1] = velocity_mm_s
+        slot[:, 2] = std_mm
 
     def clear(self, rows: BoolArray) -> None:
         """Forget ``rows`` (their filter restarted)."""
@@ -170,7 +173,10 @@ class StepTest:
         ok = np.isfinite(d).all(axis=1)
         if int(ok.sum()) < 3:
             return np.full(d.shape[0], np.nan)
-        common = np.median(d[ok], axis=0)
+        # Per-axis median over fiducials (sorting a few rows beats np.median's overhead).
+        ranked = np.sort(d[ok], axis=0)
+        m = ranked.shape[0]
+        common = ranked[m // 2] if m % 2 else 0.5 * (ranked[m // 2 - 1] + ranked[m // 2])
         var = self._r / w + ref[:, 2] ** 2
         stat: FloatArray = np.sum((d - common) ** 2 / var, axis=1)
         return stat

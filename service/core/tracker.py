@@ -377,6 +377,12 @@ class ArrayTracker:
         self._detect.push(residual)
         self._steps.push(z_mm, result.position_mm, result.velocity_mm_s, result.std_mm)
 
+    def _jumps(self, dt_s: float) -> FloatArray:
+        """The step test's statistic per fiducial, 0 where it has none."""
+        stat = self._steps.statistic(dt_s)
+        jumps: FloatArray = np.where(np.isfinite(stat), stat, 0.0)
+        return jumps
+
     def _deletion_levels(self) -> FloatArray | None:
         """The deletion statistic of every fiducial over the window (χ², 3 dof), or None."""
         count = self._detect.count
@@ -399,7 +405,7 @@ class ArrayTracker:
         motion onsets also move innovations, and unless every other fiducial is quiet.
         """
         assert self.geometry is not None
-        jump = np.nan_to_num(self._steps.statistic(dt_s), nan=0.0)
+        jump: FloatArray | None = None  # the step test, computed only when it is needed
         best: int | None = None
         best_level = 0.0
         by_geometry = False
@@ -407,6 +413,7 @@ class ArrayTracker:
             best = int(np.argmax(geo_levels))
             ties = np.flatnonzero(geo_levels >= self.geometry.tie_ratio * geo_levels[best])
             if ties.size > 1:
+                jump = self._jumps(dt_s)
                 best = int(ties[np.argmax(jump[ties])])
             best_level = float(geo_levels[best])
             by_geometry = True
@@ -416,6 +423,7 @@ class ArrayTracker:
             self.adaptive is None or self.adaptive.still_run >= 2 * self._steps.window
         )
         if calm:
+            jump = self._jumps(dt_s) if jump is None else jump
             loudest = int(np.argmax(jump))
             others = np.delete(jump, loudest)
             quiet = others.max(initial=0.0) < self.geometry.latch.off_level
