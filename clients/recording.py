@@ -221,7 +221,8 @@ def write_rows(conn: sqlite3.Connection, rows: Rows) -> None:
 
 # -- reading -----------------------------------------------------------------------------
 
-Progress = Callable[[int], None]
+#: ``progress(rows_read, rows_total)``
+Progress = Callable[[int, int], None]
 
 
 @dataclass(frozen=True)
@@ -280,8 +281,9 @@ def read_stream(
     tracker: str,
     array: str,
     progress: Progress | None = None,
+    progress_every: int = 100_000,
 ) -> StreamData:
-    """One array's ``stream`` as a StreamData; ``progress(rows_read)`` every 100k rows."""
+    """One array's ``stream`` as a StreamData; ``progress(read, total)`` every so many rows."""
     frames = conn.execute(
         "SELECT id, seq, t_ns, recv_ns, COALESCE(t_pub_ns, -1) FROM frames "
         "WHERE stream=? AND tracker=? AND array=? ORDER BY seq, id",
@@ -306,15 +308,21 @@ def read_stream(
     col_of_id = {int(i): c for c, i in enumerate(ids)}
     xyz = np.full((table.shape[0], ids.shape[0], 3), np.nan)
     status = np.full((table.shape[0], ids.shape[0]), "", dtype="<U13")
+    where = (stream, tracker, array)
+    total = 0
+    if progress is not None:
+        total = conn.execute(
+            "SELECT COUNT(*) FROM fiducials WHERE stream=? AND tracker=? AND array=?", where
+        ).fetchone()[0]
     cursor = conn.execute(
         "SELECT frame, id, x, y, z, status FROM fiducials WHERE stream=? AND tracker=? AND array=?",
-        (stream, tracker, array),
+        where,
     )
     n_read = 0
     for frame_id, fid, x, y, z, st in cursor:
         n_read += 1
-        if progress is not None and n_read % 100_000 == 0:
-            progress(n_read)
+        if progress is not None and n_read % progress_every == 0:
+            progress(n_read, total)
         row = row_of_frame.get(frame_id)
         if row is None:
             continue  # a repeated seq's later copy

@@ -37,8 +37,9 @@ Json = dict[str, Any]
 
 
 def _progress(stream: str, tracker: str, array: str) -> Progress:
-    def show(rows: int) -> None:
-        print(f"kf-report: {tracker}/{array} {stream}: {rows:,} rows", file=sys.stderr, flush=True)
+    def show(rows: int, total: int) -> None:
+        done = f"{rows:,} of {total:,} fiducial rows ({100 * rows / max(total, 1):.0f} %)"
+        print(f"kf-report: {tracker}/{array} {stream}: {done}", file=sys.stderr, flush=True)
 
     return show
 

@@ -106,6 +106,9 @@ def test_frames_fiducials_and_alerts_round_trip(tmp_path: Path) -> None:
     assert data.recv_ns.tolist() == [T0 + 10, T0 + 5_000_020]
     np.testing.assert_array_equal(data.xyz_mm[0, 1], [np.nan] * 3)
     np.testing.assert_array_equal(data.xyz_mm[1, 1], [4.0, 5.0, 6.0])
+    calls: list[tuple[int, int]] = []
+    recording.read_stream(conn, "raw", "t1", "a1", lambda *a: calls.append(a), progress_every=2)
+    assert calls == [(2, 4), (4, 4)]
     filt = recording.read_stream(conn, "filtered", "t1", "a1")
     assert filt.status.tolist() == [["tracking"], ["lost"]]
     assert (filt.t_pub_ns - filt.t_ns).tolist() == [123, 123]
