@@ -53,13 +53,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="kf-sim",
         description="Publish simulated optical-tracker frames (RawFrame) on the kf bus.",
+        epilog="examples:\n"
+        "  kf-sim --demo                                 the paper, through a kf-service\n"
+        "  kf-sim --connect tcp/127.0.0.1:7447 --truth   the paper's 5 s at 200 fps\n"
+        "  kf-sim --scenario dropout --arrays 16 --speed 0\n"
+        "  kf-sim --replay run.db --speed 2              a kf-record recording, 2x",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--scenario", choices=NAMES, default="paper", help="default: paper")
     parser.add_argument("--tracker", default="sim", help="tracker key segment (default: sim)")
     parser.add_argument(
         "--arrays", type=int, default=1, metavar="N", help="arrays array0..N-1, seeds seed+i"
     )
-    parser.add_argument("--rate", type=positive_float, default=200.0, metavar="FPS")
+    parser.add_argument(
+        "--rate", type=positive_float, default=200.0, metavar="FPS", help="default: 200"
+    )
     parser.add_argument(
         "--duration",
         type=positive_float,
@@ -67,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="seconds of stream (default: the scenario's own length; paper: 5 s)",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="noise seed (default: 0)")
     parser.add_argument(
         "--noise-mm",
         type=positive_float,
@@ -85,10 +93,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the clock F times faster; 0 = as fast as possible (default: 1)",
     )
     parser.add_argument(
-        "--replay", default=None, metavar="DB", help="republish a kf-record recording's raw frames"
+        "--replay",
+        default=None,
+        metavar="DB",
+        help="republish a kf-record recording's raw frames (--truth: and truth) at the"
+        " recorded pace times --speed",
     )
     parser.add_argument(
-        "--demo", action="store_true", help="start (or find) a kf-service and show it at work"
+        "--demo",
+        action="store_true",
+        help="find or start a kf-service, stream the paper's dataset through it, print"
+        " live errors and the paper's table (honours --duration, --speed, --seed)",
     )
     parser.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default: kf)")
     add_bus_arguments(parser)

@@ -9,6 +9,10 @@ rate does not drift, however long the run.
 
 Payloads are encoded just in time (about 4 µs per RawFrame of four fiducials on the
 development machine, against a 5 ms frame period), so memory stays flat on long runs.
+Pre-building them all does not pace better: 16 arrays × 200 fps for 4 s, three
+alternating runs each, sent messages late by p50 0.48–0.52 ms and p99 1.1–1.3 ms just
+in time against p50 0.44–0.52 ms and p99 1.1–1.8 ms pre-built. That lateness is the
+16 publishes of a frame going out one after the other, not the encoding.
 """
 
 from __future__ import annotations
