@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from kf_clients import analysis
-from kf_clients.sim.scenarios import PAPER_NOISE_STD_MM
+from kf_clients.sim.scenarios import PAPER_NOISE_STD_MM, generator
 from kf_clients.sim.scenarios.paper import generate, paper_truth
 
 
@@ -69,3 +69,19 @@ def test_a_slow_drift_of_half_a_noise_sigma_still_counts_as_still() -> None:
 def test_too_few_samples_is_a_clear_error() -> None:
     with pytest.raises(ValueError, match="too few"):
         analysis.estimate_noise(still_frames(0, n_frames=5))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recovers_the_static_scenarios_noise(seed: int) -> None:
+    scenario = generator("static")(seed=seed, duration_s=10.0)
+    est = analysis.estimate_noise(scenario.raw_mm)
+    assert est.still
+    np.testing.assert_allclose(est.std_mm, PAPER_NOISE_STD_MM, rtol=0.05)
+
+
+def test_recovers_an_overridden_noise() -> None:
+    noise = (0.05, 0.08, 0.3)
+    est = analysis.estimate_noise(
+        generator("static")(seed=4, duration_s=10.0, noise_std_mm=noise).raw_mm
+    )
+    np.testing.assert_allclose(est.std_mm, noise, rtol=0.05)
