@@ -20,8 +20,8 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
+import urllib.request
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -42,8 +42,11 @@ from .scenarios.paper import BURN_IN_FRAMES
 
 START_TIMEOUT_S = 10.0
 STOP_TIMEOUT_S = 5.0
-#: How long the last filtered frames may take to come back after the last raw one, s.
-DRAIN_TIMEOUT_S = 1.0
+#: After the last raw frame, wait for the filtered ones while they keep coming (a busy
+#: service works through a backlog, and closing the bus now would discard it), until
+#: none came for DRAIN_IDLE_S or DRAIN_MAX_S has passed, s.
+DRAIN_IDLE_S = 1.0
+DRAIN_MAX_S = 30.0
 AXES = "XYZ"
 
 #: The paper's Table 1 (simulated dataset), MSE in mm²: (fiducial, axis) -> (raw, KF).
@@ -150,6 +153,34 @@ def started_service(prefix: str, workdir: Path) -> Iterator[StartedService]:
         service.stop()
 
 
+#: The service's counters the demo reports, as Prometheus series name prefixes.
+COUNTERS = {
+    "kf_frames_received_total": "received",
+    "kf_frames_published_total": "published",
+    "kf_frames_rejected_total": "rejected",
+    "kf_frames_dropped_total": "seq gaps",
+}
+
+
+def service_counters(metrics_url: str) -> str:
+    """``received N, published N, ...`` from one scrape of the service's /metrics.
+
+    Rejections are summed over their reasons. An unreachable endpoint gives a note,
+    not an error: the counters are a courtesy, the table is the result.
+    """
+    try:
+        with urllib.request.urlopen(metrics_url, timeout=2.0) as response:
+            text = response.read().decode()
+    except OSError as exc:
+        return f"metrics unavailable ({exc})"
+    totals = dict.fromkeys(COUNTERS, 0.0)
+    for line in text.splitlines():
+        name = line.split("{", 1)[0].split(" ", 1)[0]
+        if name in totals:
+            totals[name] += float(line.rsplit(" ", 1)[1])
+    return ", ".join(f"{label} {totals[name]:.0f}" for name, label in COUNTERS.items())
+
+
 def wait_until_alive(bus: Bus, service: StartedService, prefix: str) -> None:
     """Poll the service's liveliness token until ``START_TIMEOUT_S`` has passed."""
     key = liveliness_key(prefix, service.instance)
@@ -167,48 +198,64 @@ def wait_until_alive(bus: Bus, service: StartedService, prefix: str) -> None:
 
 
 class Collector:
-    """Filtered positions by seq and the alerts seen, filled from Zenoh's threads.
+    """Filtered positions by seq and the alerts seen.
 
-    Payloads that do not decode are counted, not raised: the demo must not crash on
-    a service that speaks a newer or broken contract.
+    The Zenoh callbacks only append the payload (a slow subscriber would back up the
+    service's publisher, which drops rather than waits); ``decode_new`` turns them into
+    numbers on the demo's own thread. Payloads that do not decode are counted, not
+    raised: the demo must not crash on a service with a newer or broken contract.
     """
 
     def __init__(self, scenario: Scenario) -> None:
         self.filtered_mm = np.full_like(scenario.truth_mm, np.nan)
         self.column = {int(fid): i for i, fid in enumerate(scenario.fiducial_ids)}
-        self.received = 0
         self.alerts: list[str] = []
         self.undecodable = 0
-        self._lock = threading.Lock()
+        # list.append is atomic under the GIL: the callbacks need no lock.
+        self._filtered: list[bytes] = []
+        self._alerts: list[bytes] = []
+        self._decoded_filtered = 0
+        self._decoded_alerts = 0
+
+    @property
+    def received(self) -> int:
+        """Filtered frames received so far."""
+        return len(self._filtered)
 
     def on_filtered(self, _key: str, payload: bytes) -> None:
-        """Store one FilteredFrame's positions (NaN for lost fiducials)."""
-        try:
-            frame = FILTERED_DECODER.decode(payload)
-        except msgspec.DecodeError:
-            with self._lock:
+        """Keep one FilteredFrame payload (Zenoh's thread)."""
+        self._filtered.append(payload)
+
+    def on_alert(self, _key: str, payload: bytes) -> None:
+        """Keep one Alert payload (Zenoh's thread)."""
+        self._alerts.append(payload)
+
+    def decode_new(self) -> None:
+        """Decode what arrived since the last call: positions by seq, alerts as text."""
+        end = len(self._filtered)
+        for payload in self._filtered[self._decoded_filtered : end]:
+            try:
+                frame = FILTERED_DECODER.decode(payload)
+            except msgspec.DecodeError:
                 self.undecodable += 1
-            return
-        with self._lock:
+                continue
             if 0 <= frame.seq < self.filtered_mm.shape[0]:
                 for fiducial in frame.fiducials:
                     column = self.column.get(fiducial.id)
                     if column is not None and fiducial.xyz is not None:
                         self.filtered_mm[frame.seq, column] = fiducial.xyz
-            self.received += 1
-
-    def on_alert(self, _key: str, payload: bytes) -> None:
-        """Note one alert as ``kind raised|cleared [fiducial N] at seq S``."""
-        try:
-            alert = ALERT_DECODER.decode(payload)
-        except msgspec.DecodeError:
-            with self._lock:
+        self._decoded_filtered = end
+        end = len(self._alerts)
+        for payload in self._alerts[self._decoded_alerts : end]:
+            try:
+                alert = ALERT_DECODER.decode(payload)
+            except msgspec.DecodeError:
                 self.undecodable += 1
-            return
-        where = f" fiducial {alert.fiducial}" if alert.fiducial is not None else ""
-        edge = "raised" if alert.active else "cleared"
-        with self._lock:
+                continue
+            where = f" fiducial {alert.fiducial}" if alert.fiducial is not None else ""
+            edge = "raised" if alert.active else "cleared"
             self.alerts.append(f"{alert.kind} {edge}{where} at seq {alert.seq}")
+        self._decoded_alerts = end
 
 
 def rms_3d_mm(error_mm: NDArray[np.float64]) -> float:
@@ -276,6 +323,7 @@ class LiveLine:
 
     def print_line(self, frames_end: int) -> None:
         """Print the line for frames ``[window_first, frames_end)``."""
+        self.collector.decode_new()
         window = slice(self.window_first, frames_end)
         truth = self.scenario.truth_mm[window]
         raw_rms = rms_3d_mm(self.scenario.raw_mm[window] - truth)
@@ -288,6 +336,23 @@ class LiveLine:
             flush=True,
         )
         self.window_first = frames_end
+
+
+def wait_for_backlog(collector: Collector, sent: int) -> None:
+    """Wait until ``sent`` filtered frames are back, or they stop coming (see DRAIN_*).
+
+    Also after a Ctrl-C: the frames already sent are worth their answer, and the wait
+    ends within DRAIN_IDLE_S of the service falling silent.
+    """
+    now = time.monotonic()
+    give_up, last_change, last_count = now + DRAIN_MAX_S, now, collector.received
+    while collector.received < sent:
+        now = time.monotonic()
+        if collector.received != last_count:
+            last_change, last_count = now, collector.received
+        if now - last_change > DRAIN_IDLE_S or now > give_up:
+            return
+        time.sleep(0.01)
 
 
 # -- the run -------------------------------------------------------------------------------
@@ -317,9 +382,8 @@ def stream(bus: Bus, args: argparse.Namespace, stop: Callable[[], bool]) -> int:
     messages = scenario_messages([scenario], time.time_ns(), truth=True)
     report = pace(messages, publishers, speed=args.speed, should_stop=stop, on_sent=live.on_sent)
     sent = report.sent.get(0, 0)
-    deadline = time.monotonic() + DRAIN_TIMEOUT_S
-    while collector.received < sent and time.monotonic() < deadline:
-        time.sleep(0.01)
+    wait_for_backlog(collector, sent)
+    collector.decode_new()
     live.print_line(round(report.last_offset_s * args.rate) + 1 if sent else 0)
     early = " (stopped early by signal)" if report.stopped else ""
     print(f"\nkf-sim demo: {sent} frames sent, {collector.received} filtered frames back{early}")
@@ -356,6 +420,7 @@ def run_demo(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
         except DemoError as exc:
             print(f"kf-sim demo: {exc}", file=sys.stderr)
             return 1
+        print(f"kf-sim demo: the service counted {service_counters(service.metrics_url)}")
         status = service.stop()
         print(f"kf-sim demo: stopped kf-service (exit {status})", flush=True)
         return code

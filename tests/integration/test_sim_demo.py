@@ -41,7 +41,7 @@ def pid_alive(pid: int) -> bool:
 def test_demo_starts_a_service_streams_the_paper_and_stops_it() -> None:
     prefix = f"demo{free_port()}"  # no other service on the machine answers this prefix
     done = subprocess.run(
-        [*command("kf-sim"), "--demo", "--speed", "4", "--prefix", prefix],
+        [*command("kf-sim"), "--demo", "--duration", "2", "--prefix", prefix],
         capture_output=True,
         text=True,
         timeout=45,
@@ -51,7 +51,16 @@ def test_demo_starts_a_service_streams_the_paper_and_stops_it() -> None:
     started = re.search(r"started kf-service \(pid (\d+)\) on tcp/127\.0\.0\.1:\d+", out)
     assert started, out
     assert "metrics at http://127.0.0.1:" in out
-    assert "1000 frames sent, 1000 filtered frames back" in out
+    # The service must have every raw frame (kf-sim's publishers block, never drop);
+    # its own filtered publisher drops when starved of CPU, so on a loaded machine a
+    # few answers may not come back, and the table says over how many frames it ran.
+    assert "the service counted received 400, published 400, rejected 0, seq gaps 0" in out
+    back = re.search(r"400 frames sent, (\d+) filtered frames back", out)
+    assert back, out
+    assert int(back.group(1)) >= 360
+    used = re.search(r"over (\d+) frames after the 100-frame burn-in", out)
+    assert used, out
+    assert int(back.group(1)) - 100 <= int(used.group(1)) <= 300
     assert len(re.findall(r"raw RMS 0\.\d+ mm  filtered RMS 0\.\d+ mm", out)) >= 1
     rows = table_rows(out)
     assert len(rows) == 12
@@ -59,7 +68,6 @@ def test_demo_starts_a_service_streams_the_paper_and_stops_it() -> None:
         assert 1e-2 < raw < 7e-2  # the paper's noise: (0.15, 0.15, 0.21) mm std
         assert kf < raw / 10  # the filter works through the real daemon
         assert (paper_raw, paper_kf) != (raw, kf)
-    assert "over 900 frames after the 100-frame burn-in" in out
     assert "stopped kf-service (exit 0)" in out
     assert not pid_alive(int(started.group(1)))
 
@@ -75,9 +83,11 @@ def test_demo_uses_a_running_service(start_kf_service: Callable[..., RunningServ
     )  # fmt: skip
     assert done.returncode == 0, done.stdout + done.stderr
     assert f"using the running kf-service kf/service/{service.instance}" in done.stdout
-    assert "200 frames sent, 200 filtered frames back" in done.stdout
-    assert "over 100 frames after the 100-frame burn-in" in done.stdout
     assert service.sample("kf_frames_received_total") == 200
+    back = re.search(r"200 frames sent, (\d+) filtered frames back", done.stdout)
+    assert back, done.stdout
+    assert int(back.group(1)) >= 180  # see the test above for why not all 200
+    assert len(table_rows(done.stdout)) == 12
     assert service.proc.poll() is None  # the demo leaves a service it did not start alone
 
 

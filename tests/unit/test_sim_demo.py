@@ -19,7 +19,7 @@ def _filtered(seq: int, xyz: list[tuple[float, float, float] | None]) -> bytes:
     return encode(FilteredFrame(seq=seq, t_ns=seq, t_pub_ns=seq, fiducials=fiducials))
 
 
-def test_collector_stores_positions_by_seq_and_counts_what_does_not_decode() -> None:
+def test_collector_decodes_positions_by_seq_and_counts_what_does_not_decode() -> None:
     scenario = paper.generate(seed=0, n_frames=10)
     collector = Collector(scenario)
     collector.on_filtered(
@@ -32,13 +32,18 @@ def test_collector_stores_positions_by_seq_and_counts_what_does_not_decode() -> 
         encode(Alert(seq=4, t_ns=0, kind="missing", active=True, fiducial=2)),
     )
     collector.on_alert("kf/alerts/sim/array0", b"{}")
-    assert collector.received == 2
+    assert collector.received == 3
+    assert collector.alerts == []  # nothing is decoded on the callback's thread
+    collector.decode_new()
     assert collector.undecodable == 2
     assert collector.filtered_mm[3, 0].tolist() == [1.0, 2.0, 3.0]
     assert collector.filtered_mm[3, 3].tolist() == [4.0, 5.0, 6.0]
     assert np.isnan(collector.filtered_mm[3, 1:3]).all()
     assert np.isnan(collector.filtered_mm[:3]).all()
     assert collector.alerts == ["missing raised fiducial 2 at seq 4"]
+    collector.decode_new()  # nothing new: nothing counted twice
+    assert collector.undecodable == 2
+    assert len(collector.alerts) == 1
 
 
 def test_rms_3d_ignores_rows_with_nan() -> None:
