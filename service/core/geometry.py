@@ -27,6 +27,10 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
+#: Directions in which a fit keeps less than this fraction (relative to the best) of a
+#: fiducial's shift are treated as blind by the deletion test.
+BLIND_RTOL = 0.02
+
 #: A point set whose second singular value is below this fraction of its first is
 #: treated as collinear: the rotation about the line through it is not determined.
 COLLINEAR_RTOL = 1e-6
@@ -193,8 +197,12 @@ class DeletionTest(NamedTuple):
         inv_blocks = np.empty((m, 3, 3))
         for k in range(m):
             block = resid_op[3 * k : 3 * k + 3, 3 * k : 3 * k + 3]
-            # pinv, not inv: for a coplanar array a block can be singular (no check at all).
-            inv_blocks[k] = np.linalg.pinv(block, rcond=1e-9, hermitian=True)
+            # pinv, not inv: for a coplanar array a block can be singular (no check at
+            # all), and a nearly blind direction (fiducial 1 of the paper's array along
+            # the normal keeps 0.5 % of a shift) is dropped rather than magnified: there
+            # any model error (the whitening is per tracker axis, the fit unweighted)
+            # would be amplified hundreds of times into false alarms.
+            inv_blocks[k] = np.linalg.pinv(block, rcond=BLIND_RTOL, hermitian=True)
         return DeletionTest(rows, inv_blocks)
 
     def statistics(self, residual_array_mm: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -6,7 +6,8 @@ Three pure pieces, each tested on its own:
   innovation on one fiducial while the others agree with their predictions. It is
   rejected (the filter predicts only) unless too many fiducials jump together, which
   is the array moving, not a spike, or the same fiducial has already been rejected
-  ``max_consecutive`` times, which is a step, left to the step tests.
+  ``max_consecutive`` times in a row, which is a step, left to the step tests (it is
+  then accepted until its NIS falls below the gate again).
 * ``WindowMean``: the mean of the last ``W`` frames of a per-fiducial 3-vector, with
   missing frames skipped. A step of size ``b`` under white noise ``σ`` has, after ``W``
   frames, a window mean whose squared Mahalanobis length is ``W·b²/σ²`` (non-central
@@ -16,8 +17,8 @@ Three pure pieces, each tested on its own:
   a 4-fiducial array cannot tell two covered fiducials apart); clear after
   ``clear_frames`` consecutive frames below ``off_level``.
 
-Innovation statistics (``innovation_step_statistic``) and the rigid-fit deletion
-statistic (``geometry.DeletionTest``) feed the latch; ``tracker.ArrayTracker`` combines
+The step test against the filter's past prediction (``StepTest``) and the rigid-fit
+deletion statistic (``geometry.DeletionTest``) feed the latch; ``tracker.ArrayTracker`` combines
 them. All statistics are dimensionless (normalised by the noise variance).
 """
 
@@ -36,7 +37,7 @@ IntArray = NDArray[np.int64]
 def nis_gate(
     nis: FloatArray,
     gate: float,
-    rejected_run: IntArray,
+    over_run: IntArray,
     max_consecutive: int,
 ) -> BoolArray:
     """Which fiducials' measurements to reject this frame, (N,).
@@ -45,13 +46,15 @@ def nis_gate(
         nis: predicted NIS ``yᵀS⁻¹y`` of this frame's measurement per fiducial, NaN where
             there is none, (N,).
         gate: reject above this (χ², 3 dof; 30 is exceeded by chance once in ~10⁶).
-        rejected_run: consecutive frames each fiducial has already been rejected, (N,).
-        max_consecutive: never reject a fiducial more often than this in a row.
+        over_run: consecutive frames, before this one, that each fiducial's NIS was
+            above the gate, (N,).
+        max_consecutive: after this many frames above the gate in a row a fiducial is
+            no longer rejected until its NIS comes back below once: a step, not a spike.
 
     Only a minority may be rejected: if more than ``(n_seen − 1) // 2`` fiducials exceed
     the gate together, the array itself moved unexpectedly and every measurement is kept.
     """
-    over = np.isfinite(nis) & (nis > gate) & (rejected_run < max_consecutive)
+    over = np.isfinite(nis) & (nis > gate) & (over_run < max_consecutive)
     n_seen = int(np.isfinite(nis).sum())
     if int(over.sum()) > max(1, (n_seen - 1) // 2):
         return np.zeros_like(over)
@@ -103,17 +106,6 @@ class WindowMean:
         with np.errstate(invalid="ignore", divide="ignore"):
             mean: FloatArray = self._sum / self._count[:, None]
         return mean
-
-
-def innovation_step_statistic(mean_normalised: FloatArray, count: FloatArray) -> FloatArray:
-    """Windowed step statistic per fiducial: ``count · |ȳ/√S|²`` (χ², 3 dof when no step).
-
-    Args:
-        mean_normalised: window mean of the innovation divided per axis by ``√S``, (N, 3).
-        count: frames in each window, (N,).
-    """
-    stat: FloatArray = count * np.einsum("ni,ni->n", mean_normalised, mean_normalised)
-    return stat
 
 
 class StepTest:

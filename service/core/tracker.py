@@ -10,9 +10,12 @@ fiducial lost. The order of one step:
 1. predict every filter and gate single-frame spikes (``occlusion.nis_gate``);
 2. step the filter (one bank, or the still/moving pair of ``adaptive``);
 3. with geometry: a windowed rigid-fit deletion test on the raw measurements names a
-   shifted fiducial (ties, as for shifts along a coplanar array's normal, go to the
-   fiducial whose own innovations jumped), with hysteresis (``occlusion.OcclusionLatch``);
+   shifted fiducial; on a still array the step test against each filter's past
+   prediction (``occlusion.StepTest``) breaks geometric ties and catches shifts the fit
+   cannot see (along a coplanar array's normal); hysteresis in ``occlusion.OcclusionLatch``;
 4. fit the pose to the trusted filtered positions, reconstruct the others from it.
+
+See ``docs/robustness.md`` for the statistics, thresholds and measured behaviour.
 """
 
 from __future__ import annotations
@@ -179,7 +182,7 @@ class ArrayTracker:
         else:
             self.bank = FilterBank(n, noise, r_mm2, p0_diag)
         self.gate = gate
-        self._rejected_run = np.zeros(n, dtype=np.int64)
+        self._over_run = np.zeros(n, dtype=np.int64)
         # Frames since each filter (re)started. A young filter (v = 0 after a restart)
         # lags a moving array: it is not gated, and with geometry it is reconstructed
         # rather than trusted until it has run ``clear_window`` frames.
@@ -212,7 +215,7 @@ class ArrayTracker:
             self.adaptive.reset(rows)
         else:
             self.bank.reset(rows)
-        self._rejected_run[rows] = 0
+        self._over_run[rows] = 0
         self._age[rows] = 0
         if self.geometry is not None:
             self._latch.drop(rows)
@@ -228,10 +231,11 @@ class ArrayTracker:
             y = z_mm - prior.position_mm
             nis_pred = np.einsum("ni,ni->n", y, y / prior.var_mm2)
             rejected = nis_gate(
-                nis_pred, self.gate.nis_gate, self._rejected_run, self.gate.max_consecutive
+                nis_pred, self.gate.nis_gate, self._over_run, self.gate.max_consecutive
             )
             rejected &= self._age >= self.gate.young_frames
-            self._rejected_run = np.where(rejected, self._rejected_run + 1, 0)
+            over = np.isfinite(nis_pred) & (nis_pred > self.gate.nis_gate)
+            self._over_run = np.where(over, self._over_run + 1, 0)
             if rejected.any():
                 z_mm = z_mm.copy()
                 z_mm[rejected] = np.nan
@@ -327,8 +331,8 @@ class ArrayTracker:
             std_mm=std,
             nis=result.nis,
             status=status,
-            occluded=latched,
-            occlusion_shift_mm=np.where(latched, shift, np.nan),
+            occluded=self._latch.latched.copy(),
+            occlusion_shift_mm=np.where(self._latch.latched, shift, np.nan),
             pose=pose,
             geometry_alarm=self._geometry_alarm(settings, fit),
             moving=moving,
@@ -412,9 +416,12 @@ class ArrayTracker:
         if geo_levels is not None:
             best = int(np.argmax(geo_levels))
             ties = np.flatnonzero(geo_levels >= self.geometry.tie_ratio * geo_levels[best])
-            if ties.size > 1:
+            if ties.size > 1 and not moving:
+                # Geometry cannot tell these apart; the step test may, if it is clear.
                 jump = self._jumps(dt_s)
-                best = int(ties[np.argmax(jump[ties])])
+                loud = ties[np.argmax(jump[ties])]
+                if jump[loud] > self.geometry.latch.off_level:
+                    best = int(loud)
             best_level = float(geo_levels[best])
             by_geometry = True
         # The step test trusts the filter's past state: not while moving, nor in the

@@ -121,5 +121,8 @@ def test_deletion_test_names_an_in_plane_shift_and_ties_along_the_normal() -> No
     assert fit is not None
     d, _ = test.statistics((points - map_geometry(fit, GEOMETRY)) @ fit.rotation)
     # Only one out-of-plane number is checked by a 4-point planar fit: every hypothesis
-    # explains it equally well, so geometry cannot name this fiducial.
-    np.testing.assert_allclose(d, d[0], rtol=1e-3)
+    # explains it equally well, so geometry cannot name this fiducial. Fiducial 1 keeps
+    # only 0.5 % of such a shift and is treated as blind there (BLIND_RTOL).
+    np.testing.assert_allclose(d[1:], d[1], rtol=1e-3)
+    assert d[1] > 0.01
+    assert d[0] < 1e-4

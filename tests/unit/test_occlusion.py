@@ -10,7 +10,6 @@ from kf_service.core.occlusion import (
     OcclusionLatch,
     StepTest,
     WindowMean,
-    innovation_step_statistic,
     nis_gate,
 )
 
@@ -26,10 +25,11 @@ def test_gate_keeps_everything_when_most_fiducials_jump_together() -> None:
     assert not nis_gate(nis, 30.0, np.zeros(4, dtype=np.int64), 2).any()
 
 
-def test_gate_gives_up_on_a_fiducial_after_max_consecutive_rejections() -> None:
+def test_gate_gives_up_on_a_fiducial_after_max_consecutive_frames_over() -> None:
     nis = np.array([2.0, 400.0, 1.0, np.nan])
-    run = np.array([0, 2, 0, 0])
-    assert not nis_gate(nis, 30.0, run, 2).any()
+    assert nis_gate(nis, 30.0, np.array([0, 1, 0, 0]), 2)[1]
+    assert not nis_gate(nis, 30.0, np.array([0, 2, 0, 0]), 2).any()
+    assert not nis_gate(nis, 30.0, np.array([0, 7, 0, 0]), 2).any()
 
 
 def test_window_mean_skips_missing_rows_and_forgets_old_frames() -> None:
@@ -44,12 +44,18 @@ def test_window_mean_skips_missing_rows_and_forgets_old_frames() -> None:
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_innovation_statistic_is_chi2_3_without_a_step(seed: int) -> None:
+def test_step_statistic_is_about_chi2_3_without_a_step(seed: int) -> None:
     rng = np.random.default_rng(seed)
-    window = 20
-    means = rng.normal(size=(20000, 3)).reshape(-1, window, 3).mean(axis=1)
-    stat = innovation_step_statistic(means, np.full(means.shape[0], window))
-    assert stat.mean() == pytest.approx(3.0, rel=0.1)
+    r = np.array([0.0225, 0.0225, 0.0441])
+    test = StepTest(4, 20, r)
+    zero = np.zeros((4, 3))
+    stats = []
+    for k in range(2000):
+        test.push(rng.normal(size=(4, 3)) * np.sqrt(r), zero, zero, zero + 1e-6)
+        if k >= 21 and k % 21 == 0:  # non-overlapping windows
+            stats.append(test.statistic(0.005))
+    # The median removal takes some variance out: a little under 3 dof on average.
+    assert 2.0 < float(np.mean(stats)) < 3.2
 
 
 def test_step_test_sees_a_step_on_one_fiducial_and_not_a_common_drift() -> None:
