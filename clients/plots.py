@@ -133,8 +133,11 @@ def _alert_timeline(
         start = 0.0 if e["raised_t_ns"] is None else (e["raised_t_ns"] - t0) / 1e9
         end = t_end if e["cleared_t_ns"] is None else (e["cleared_t_ns"] - t0) / 1e9
         ax.broken_barh([(start, max(end - start, 1e-3))], (y - 0.4, 0.8), color=f"C{y % 10}")
+        if e["cleared_t_ns"] is None:  # a bar that may be too short to see: say so
+            ax.plot([start], [y], marker=">", color=f"C{y % 10}", ms=8)
+            ax.annotate("still active", (start, y), xytext=(6, 8), textcoords="offset points")
     ax.set_yticks(range(len(lanes)), list(lanes))
-    ax.set_xlim(0, max(t_end, 1e-3))
+    ax.set_xlim(0, max(t_end, 1e-3) * 1.05)
     ax.set_xlabel("time since first frame (s)")
     ax.set_title(f"{report['tracker']}/{report['array']} alerts (raise → clear)")
     if not lanes:
