@@ -126,16 +126,22 @@ def main() -> None:
     t0 = time.perf_counter()
     rows: list[tuple[str, str]] = []
 
-    # Paper dataset: worst cell of the per-cell median MSE.
-    for name, section in (("paper config", {"model": "paper"}), ("default config", {})):
+    # Paper dataset: worst cell of the per-cell median MSE (1000 frames a seed, so at
+    # least 10 seeds: a median of three is too noisy to compare with 1e-3).
+    paper_seeds = range(max(args.seeds, 10))
+    for name, section in MODELS.items():
         cells = []
-        for seed in seeds:
+        for seed in paper_seeds:
             sc = paper.generate(seed)
             err = positions(run(build_tracker(config(section, None), "x", [1, 2, 3, 4]), sc))
             cells.append(((err - sc.truth_mm)[BURN_IN:] ** 2).mean(axis=0))
         med = np.median(cells, axis=0)
         rows.append(
-            (f"paper data MSE, {name}", f"worst cell {med.max():.2e} mm², mean {med.mean():.2e}")
+            (
+                f"paper data MSE, {name}",
+                f"worst of 24 cells {med.max():.2e} mm², mean {med.mean():.2e} "
+                f"({len(paper_seeds)} seeds)",
+            )
         )
 
     # Hand-held motion: every model.

@@ -43,11 +43,13 @@ class RigidFit(NamedTuple):
         rotation: proper rotation (det = +1), (3, 3).
         translation_mm: (3,), mm.
         fre_mm: RMS distance between the fitted points and the mapped geometry, mm.
+        residual_mm: ``p − (R·g + t)`` of the fitted rows, in their order, (M, 3) mm.
     """
 
     rotation: FloatArray
     translation_mm: FloatArray
     fre_mm: float
+    residual_mm: FloatArray
 
 
 def rigid_fit(geometry_mm: FloatArray, points_mm: FloatArray) -> RigidFit | None:
@@ -71,20 +73,22 @@ def is_collinear(geometry_mm: FloatArray) -> bool:
 
 def _kabsch(g0: FloatArray, g_mean: FloatArray, points_mm: FloatArray) -> RigidFit:
     """The fit for a geometry already centred (``g0``, its mean ``g_mean``), (M, 3)."""
-    p_mean = points_mm.mean(axis=0)
+    m = g0.shape[0]
+    # np.mean's bookkeeping costs more than the sum itself for a handful of rows.
+    p_mean = points_mm.sum(axis=0) / m
     p0 = points_mm - p_mean
     # Cross-covariance H = Σ g0ᵢ p0ᵢᵀ; with H = U S Vᵀ the best rotation is V D Uᵀ.
     u, _, vt = np.linalg.svd(g0.T @ p0)
     # D = diag(1, 1, det(V Uᵀ)) keeps a proper rotation: without it a noisy or planar
     # set can be "fitted" by a reflection, which no rigid array can do.
-    rotation = vt.T @ u.T
+    rotation = (u @ vt).T
     if _det3(rotation) < 0.0:
         vt[2] = -vt[2]
-        rotation = vt.T @ u.T
+        rotation = (u @ vt).T
     translation = p_mean - rotation @ g_mean
     residual = p0 - g0 @ rotation.T
-    fre = math.sqrt(float(np.einsum("ij,ij->", residual, residual)) / g0.shape[0])
-    return RigidFit(rotation, translation, fre)
+    fre = math.sqrt(float((residual * residual).sum()) / m)
+    return RigidFit(rotation, translation, fre, residual)
 
 
 def _det3(m: FloatArray) -> float:

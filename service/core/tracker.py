@@ -376,8 +376,7 @@ class ArrayTracker:
             fit = self._fitter.fit(z_mm, self._all_rows)
             if fit is not None:
                 # Whitened per tracker axis, then into the array frame (row vectors: r·R).
-                raw_residual = z_mm - map_geometry(fit, g)
-                residual = (raw_residual / self._sigma) @ fit.rotation
+                residual = (fit.residual_mm / self._sigma) @ fit.rotation
         self._detect.push(residual)
         self._steps.push(z_mm, result.position_mm, result.velocity_mm_s, result.std_mm)
 
