@@ -278,7 +278,7 @@ class ArrayTracker:
     ) -> TrackResult:
         g = settings.geometry_mm
         seen = np.isfinite(z_mm).all(axis=1) & live
-        self._push_detection(g, z_mm, result, seen)
+        self._push_detection(z_mm, result, seen)
         geo_levels = self._deletion_levels()
         if not self._latch.latched.any():
             candidate, level, by_geometry = self._candidate(moving, geo_levels, dt_s)
@@ -367,10 +367,8 @@ class ArrayTracker:
             self._latch.update_clear(row, level)
         return float(np.linalg.norm(mean))
 
-    def _push_detection(
-        self, g: FloatArray, z_mm: FloatArray, result: StepResult, seen: BoolArray
-    ) -> None:
-        """Feed this frame's raw-fit residuals and innovations into the test windows."""
+    def _push_detection(self, z_mm: FloatArray, result: StepResult, seen: BoolArray) -> None:
+        """Feed this frame's raw-fit residuals and measurements into the test windows."""
         residual = np.full((self.n, 3), np.nan)
         if self._deletion is not None and seen.all():
             fit = self._fitter.fit(z_mm, self._all_rows)
