@@ -91,7 +91,7 @@ def predict(bank: FilterBank, dt_s: float) -> Prior:
     if live.any():
         q00 = _q00(bank.noise, dt_s)
         # S = H A P Aᵀ Hᵀ + H Q Hᵀ + R, per group and axis
-        s_group = np.einsum("i,gaij,j->ga", h, bank.pg, h) + q00 + bank.r_mm2
+        s_group = (bank.pg @ h) @ h + (q00 + bank.r_mm2)
         var[live] = s_group[bank.group[live]]
     return Prior(position, var)
 

@@ -216,6 +216,6 @@ class DeletionTest(NamedTuple):
         in the array frame (``Rᵀ·(p − R g − t)``), shape (M, 3). The shift is returned in
         the array frame too, (M, 3).
         """
-        shift = np.einsum("kij,kj->ki", self.inv_blocks, residual_array_mm)
-        d = np.einsum("ki,ki->k", residual_array_mm, shift)
+        shift = (self.inv_blocks @ residual_array_mm[:, :, None])[:, :, 0]
+        d = (residual_array_mm * shift).sum(axis=1)
         return d, shift

@@ -196,9 +196,11 @@ class OcclusionLatch:
     def update_raise(self, candidate: int | None, level: float) -> None:
         """Feed this frame's strongest candidate (row or None) and its statistic."""
         s = self.settings
+        if candidate is None or not level > s.on_level:
+            self._above[:] = 0  # the common case, kept cheap
+            return
         hit = np.zeros_like(self.latched)
-        if candidate is not None and level > s.on_level:
-            hit[candidate] = True
+        hit[candidate] = True
         self._above = np.where(hit, self._above + 1, 0)
         if not self.latched.any():
             ready = np.flatnonzero(self._above >= s.confirm_frames)
