@@ -126,3 +126,30 @@ def test_geometry_alarm_when_the_array_is_bent() -> None:
     # deletion test names fiducial 1, so the trusted fit is clean again.
     assert results[-1].occluded is not None and results[-1].occluded[0]
     assert results[-1].pose is not None and results[-1].pose.fre_mm < 0.1
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_hostile_frames_never_crash_and_published_rows_are_finite(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    for n_ids in (3, 4):
+        ids = IDS[:n_ids]
+        tracker = build_tracker(with_geometry(), "array", ids)
+        sc = motion.generate(seed, duration_s=4.0)
+        for k in range(sc.n_frames):
+            z = sc.raw_mm[k, :n_ids].copy()
+            z[rng.random(n_ids) < 0.2] = np.nan  # fiducials missing at random
+            if rng.random() < 0.02:
+                z[:] = np.nan  # a frame with nothing seen
+            if rng.random() < 0.01:
+                z[rng.integers(n_ids)] += rng.normal(size=3) * 50.0  # a wild outlier
+            if rng.random() < 0.01:
+                tracker.reset(rng.random(n_ids) < 0.5)
+            dt = float(rng.choice([0.005, 0.005, 0.010, 0.0049, 0.05]))
+            result = tracker.step(z, dt)
+            shown = result.status != FiducialStatus.LOST
+            assert np.isfinite(result.position_mm[shown]).all()
+            assert np.isfinite(result.velocity_mm_s[shown]).all()
+            assert np.isfinite(result.std_mm[shown]).all()
+            if result.pose is not None:
+                assert np.isfinite(result.pose.rotation).all()
+                assert result.pose.used.sum() >= 3
