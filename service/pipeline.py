@@ -37,6 +37,7 @@ from .wire import (
 
 #: Coordinates beyond this are not a tracker's measurement (mm, any axis).
 MAX_ABS_COORD_MM = 10_000.0
+_NOT_SEEN = (math.nan, math.nan, math.nan)
 STATUS_NAMES: tuple[Status, ...] = (
     "init", "tracking", "coasting", "rejected", "reconstructed", "lost",
 )  # fmt: skip
@@ -105,17 +106,16 @@ def check_frame(frame: RawFrame) -> tuple[list[int], FloatArray, BoolArray]:
     ids = [f.id for f in frame.fiducials]
     if len(set(ids)) != len(ids):
         raise FrameRejectedError("invalid", f"duplicate fiducial ids in {ids}")
+    # One conversion for the whole frame; unseen rows become NaN rows.
+    z_mm = np.array([_NOT_SEEN if f.xyz is None else f.xyz for f in frame.fiducials])
     seen = np.array([f.xyz is not None for f in frame.fiducials])
-    z_mm = np.full((len(ids), 3), np.nan)
-    if seen.any():
-        z_mm[seen] = [f.xyz for f in frame.fiducials if f.xyz is not None]
-        # abs() of a non-finite value is never <= the limit, so this also catches ±inf
-        if not (np.abs(z_mm[seen]) <= MAX_ABS_COORD_MM).all():
-            in_range = (np.abs(z_mm) <= MAX_ABS_COORD_MM).all(axis=1)
-            bad = [i for i, ok, s in zip(ids, in_range, seen, strict=True) if s and not ok]
-            raise FrameRejectedError(
-                "invalid", f"fiducials {bad}: coordinate non-finite or beyond ±10 m"
-            )
+    # "not <=" rather than ">": NaN and ±inf fail it, as they must
+    out_of_range = ~(np.abs(z_mm) <= MAX_ABS_COORD_MM) & seen[:, None]
+    if out_of_range.any():
+        bad = [i for i, row in zip(ids, out_of_range.any(axis=1), strict=True) if row]
+        raise FrameRejectedError(
+            "invalid", f"fiducials {bad}: coordinate non-finite or beyond ±10 m"
+        )
     return ids, z_mm, seen
 
 
