@@ -109,22 +109,24 @@ class RigidFitter:
 
     def __init__(self, geometry_mm: FloatArray) -> None:
         self.geometry_mm = geometry_mm
-        self._cache: dict[bytes, tuple[FloatArray, FloatArray] | None] = {}
+        self._cache: dict[bytes, tuple[FloatArray, FloatArray, bool] | None] = {}
 
     def fit(self, points_mm: FloatArray, mask: BoolArray) -> RigidFit | None:
         """The fit over rows ``mask`` of ``points_mm`` (N, 3), or None if undetermined."""
         key = mask.tobytes()
         if key not in self._cache:
             sub = self.geometry_mm[mask]
-            if sub.shape[0] < 3 or is_collinear(sub):
-                self._cache[key] = None
-            else:
+            built = None
+            if sub.shape[0] >= 3 and not is_collinear(sub):
                 g_mean = sub.mean(axis=0)
-                self._cache[key] = (sub - g_mean, g_mean)
+                built = (sub - g_mean, g_mean, bool(mask.all()))
+            self._cache[key] = built
         entry = self._cache[key]
         if entry is None:
             return None
-        return _kabsch(entry[0], entry[1], points_mm[mask])
+        g0, g_mean, every_row = entry
+        # Boolean indexing copies; with every row in the fit there is nothing to select.
+        return _kabsch(g0, g_mean, points_mm if every_row else points_mm[mask])
 
 
 def rigid_fit_masked(

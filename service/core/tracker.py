@@ -57,6 +57,17 @@ class FiducialStatus(IntEnum):
     LOST = 5
 
 
+# Plain ints for the per-frame status array (an IntEnum member lookup costs more).
+_INIT, _TRACKING, _COASTING = int(FiducialStatus.INIT), int(FiducialStatus.TRACKING), 2
+_REJECTED, _RECONSTRUCTED, _LOST = 3, 4, 5
+assert (_COASTING, _REJECTED, _RECONSTRUCTED, _LOST) == (
+    FiducialStatus.COASTING,
+    FiducialStatus.REJECTED,
+    FiducialStatus.RECONSTRUCTED,
+    FiducialStatus.LOST,
+)
+
+
 @dataclass(frozen=True)
 class TrackResult:
     """One frame's output for an array of ``N`` fiducials.
@@ -229,7 +240,7 @@ class ArrayTracker:
         if self.gate is not None:
             prior = predict(self._output_bank(), dt_s)
             y = z_mm - prior.position_mm
-            nis_pred = np.einsum("ni,ni->n", y, y / prior.var_mm2)
+            nis_pred = (y * y / prior.var_mm2).sum(axis=1)
             rejected = nis_gate(
                 nis_pred, self.gate.nis_gate, self._over_run, self.gate.max_consecutive
             )
@@ -245,14 +256,15 @@ class ArrayTracker:
         else:
             result = self.bank.step(z_mm, dt_s)
             live = self.bank.initialised
-        status = np.full(self.n, FiducialStatus.COASTING, dtype=np.int8)
-        status[result.updated] = FiducialStatus.TRACKING
-        status[result.initialised] = FiducialStatus.INIT
-        status[rejected & live] = FiducialStatus.REJECTED
-        status[~live] = FiducialStatus.LOST
+        status = np.where(result.updated, _TRACKING, _COASTING).astype(np.int8)
+        status[result.initialised] = _INIT
+        status[rejected & live] = _REJECTED
+        status[~live] = _LOST
         moving = self.adaptive is not None and self.adaptive.moving
-        self._age = np.where(live, self._age + 1, 0)
-        self._unseen = np.where(result.updated, 0, self._unseen + 1)
+        self._age += 1
+        self._age[~live] = 0
+        self._unseen += 1
+        self._unseen[result.updated] = 0
         if self.geometry is None:
             return TrackResult(
                 position_mm=result.position_mm,
@@ -313,7 +325,7 @@ class ArrayTracker:
         if fit is not None:
             pose = PoseEstimate(fit.rotation, fit.translation_mm, fit.fre_mm, trusted)
             # A trusted fiducial gated for a spike keeps its prediction (status rejected).
-            spiked = (status == FiducialStatus.REJECTED) & trusted
+            spiked = (status == _REJECTED) & trusted
             rebuild = untrusted & ~spiked
             if rebuild.any():
                 position, velocity, std = position.copy(), velocity.copy(), std.copy()
@@ -324,7 +336,7 @@ class ArrayTracker:
                 velocity[rebuild] = result.velocity_mm_s[trusted].mean(axis=0)
                 std[rebuild] = np.hypot(result.std_mm[trusted].max(axis=0), fit.fre_mm)
                 status = status.copy()
-                status[rebuild] = FiducialStatus.RECONSTRUCTED
+                status[rebuild] = _RECONSTRUCTED
         return TrackResult(
             position_mm=position,
             velocity_mm_s=velocity,
