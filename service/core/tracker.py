@@ -9,63 +9,38 @@ fiducial lost. The order of one step:
 
 1. predict every filter and gate single-frame spikes (``occlusion.nis_gate``);
 2. step the filter (one bank, or the still/moving pair of ``adaptive``);
-3. with geometry: a windowed rigid-fit deletion test on the raw measurements names a
-   shifted fiducial; on a still array the step test against each filter's past
-   prediction (``occlusion.StepTest``) breaks geometric ties and catches shifts the fit
-   cannot see (along a coplanar array's normal); hysteresis in ``occlusion.OcclusionLatch``;
-4. fit the pose to the trusted filtered positions, reconstruct the others from it.
+3. with geometry, ``array_judge.ArrayJudge``: the occlusion tests name a shifted
+   fiducial, the pose is fitted to the trusted filtered positions and the others are
+   reconstructed from it.
 
 See ``docs/robustness.md`` for the statistics, thresholds and measured behaviour.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from enum import IntEnum
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .adaptive import MotionAdaptiveFilter, SwitchSettings, predict
-from .geometry import DeletionTest, RigidFit, RigidFitter, map_geometry
-from .kalman import FilterBank, StepResult
+from .array_judge import ArrayJudge, FrameInputs, GeometrySettings, PoseEstimate
+from .kalman import FilterBank
 from .noise import ProcessNoise
-from .occlusion import (
-    LatchSettings,
-    OcclusionLatch,
-    StepTest,
-    WindowMean,
-    nis_gate,
-)
+from .occlusion import nis_gate
+from .status import COASTING, INIT, LOST, REJECTED, TRACKING, FiducialStatus
+
+__all__ = [
+    "ArrayTracker",
+    "FiducialStatus",
+    "GateSettings",
+    "GeometrySettings",
+    "PoseEstimate",
+    "TrackResult",
+]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-
-#: Frames a fiducial may go unmeasured (spike rejections, a missed frame) and still
-#: enter the pose fit with its predicted position.
-COAST_TRUST_FRAMES = 2
-
-
-class FiducialStatus(IntEnum):
-    """Per-fiducial status codes; the wire names are the lower-case member names."""
-
-    INIT = 0
-    TRACKING = 1
-    COASTING = 2
-    REJECTED = 3
-    RECONSTRUCTED = 4
-    LOST = 5
-
-
-# Plain ints for the per-frame status array (an IntEnum member lookup costs more).
-_INIT, _TRACKING, _COASTING = int(FiducialStatus.INIT), int(FiducialStatus.TRACKING), 2
-_REJECTED, _RECONSTRUCTED, _LOST = 3, 4, 5
-assert (_COASTING, _REJECTED, _RECONSTRUCTED, _LOST) == (
-    FiducialStatus.COASTING,
-    FiducialStatus.REJECTED,
-    FiducialStatus.RECONSTRUCTED,
-    FiducialStatus.LOST,
-)
 
 
 @dataclass(frozen=True)
@@ -98,23 +73,6 @@ class TrackResult:
 
 
 @dataclass(frozen=True)
-class PoseEstimate:
-    """``p_tracker = rotation · p_array + translation_mm`` fitted to trusted fiducials.
-
-    Attributes:
-        rotation: proper rotation matrix, (3, 3).
-        translation_mm: (3,), mm.
-        fre_mm: RMS residual of the fiducials used, mm.
-        used: which fiducials entered the fit, (N,).
-    """
-
-    rotation: FloatArray
-    translation_mm: FloatArray
-    fre_mm: float
-    used: BoolArray = field(repr=False)
-
-
-@dataclass(frozen=True)
 class GateSettings:
     """The spike gate: reject a measurement whose predicted NIS exceeds ``nis_gate``.
 
@@ -128,30 +86,6 @@ class GateSettings:
     nis_gate: float = 30.0
     max_consecutive: int = 2
     young_frames: int = 20
-
-
-@dataclass(frozen=True)
-class GeometrySettings:
-    """The array's rigid geometry and the occlusion tests that use it.
-
-    Attributes:
-        geometry_mm: fiducials in the array frame, rows in the tracker's order, (N, 3) mm.
-        fre_max_mm: ``geometry`` alarm above this FRE of the trusted fit, mm.
-        fre_frames: consecutive frames above (or below) ``fre_max_mm`` to raise (clear).
-        detect_window: frames in the deletion test's window.
-        clear_window: frames in the window of a latched fiducial's own residual.
-        latch: raise/clear levels and frame counts.
-        tie_ratio: candidates whose deletion statistic is within this ratio of the best
-            are indistinguishable by geometry; the innovation test picks among them.
-    """
-
-    geometry_mm: FloatArray
-    fre_max_mm: float = 0.5
-    fre_frames: int = 20
-    detect_window: int = 20
-    clear_window: int = 20
-    latch: LatchSettings = field(default_factory=LatchSettings)
-    tie_ratio: float = 0.7
 
 
 class ArrayTracker:
@@ -202,20 +136,7 @@ class ArrayTracker:
         # after ``COAST_TRUST_FRAMES`` it leaves the pose fit and is reconstructed.
         self._unseen = np.zeros(n, dtype=np.int64)
         self.geometry = geometry
-        if geometry is not None:
-            if geometry.geometry_mm.shape != (n, 3):
-                raise ValueError(f"geometry_mm must have shape ({n}, 3)")
-            self._fitter = RigidFitter(geometry.geometry_mm)
-            self._all_rows = np.ones(n, dtype=bool)
-            self._deletion = DeletionTest.build(geometry.geometry_mm, np.ones(n, dtype=bool))
-            self._latch = OcclusionLatch(n, geometry.latch)
-            self._detect = WindowMean(n, geometry.detect_window)
-            self._steps = StepTest(n, geometry.detect_window, self.r_mm2)
-            self._clear = WindowMean(n, geometry.clear_window)
-            self._fre_run = 0
-            self._alarm = False
-            self._raised_by_geometry = False
-            self._sigma = np.sqrt(self.r_mm2)
+        self.judge = ArrayJudge(n, geometry, self.r_mm2) if geometry is not None else None
 
     def _output_bank(self) -> FilterBank:
         return self.adaptive.output_bank if self.adaptive is not None else self.bank
@@ -228,11 +149,8 @@ class ArrayTracker:
             self.bank.reset(rows)
         self._over_run[rows] = 0
         self._age[rows] = 0
-        if self.geometry is not None:
-            self._latch.drop(rows)
-            for window in (self._detect, self._clear):
-                window.clear(rows)
-            self._steps.clear(rows)
+        if self.judge is not None:
+            self.judge.drop(rows)
 
     def step(self, z_mm: FloatArray, dt_s: float) -> TrackResult:
         """Track one frame: ``z_mm`` (N, 3) mm with NaN rows for unseen fiducials."""
@@ -256,16 +174,16 @@ class ArrayTracker:
         else:
             result = self.bank.step(z_mm, dt_s)
             live = self.bank.initialised
-        status = np.where(result.updated, _TRACKING, _COASTING).astype(np.int8)
-        status[result.initialised] = _INIT
-        status[rejected & live] = _REJECTED
-        status[~live] = _LOST
+        status = np.where(result.updated, TRACKING, COASTING).astype(np.int8)
+        status[result.initialised] = INIT
+        status[rejected & live] = REJECTED
+        status[~live] = LOST
         moving = self.adaptive is not None and self.adaptive.moving
         self._age += 1
         self._age[~live] = 0
         self._unseen += 1
         self._unseen[result.updated] = 0
-        if self.geometry is None:
+        if self.judge is None:
             return TrackResult(
                 position_mm=result.position_mm,
                 velocity_mm_s=result.velocity_mm_s,
@@ -274,185 +192,25 @@ class ArrayTracker:
                 status=status,
                 moving=moving,
             )
-        return self._with_geometry(self.geometry, z_mm, dt_s, result, status, live, moving)
-
-    # -- geometry: occlusion, pose, reconstruction ----------------------------------------
-
-    def _with_geometry(
-        self,
-        settings: GeometrySettings,
-        z_mm: FloatArray,
-        dt_s: float,
-        result: StepResult,
-        status: NDArray[np.int8],
-        live: BoolArray,
-        moving: bool,
-    ) -> TrackResult:
-        g = settings.geometry_mm
-        seen = np.isfinite(z_mm).all(axis=1) & live
-        self._push_detection(z_mm, result, seen)
-        geo_levels = self._deletion_levels()
-        if not self._latch.latched.any():
-            candidate, level, by_geometry = self._candidate(moving, geo_levels, dt_s)
-            self._latch.update_raise(candidate, level)
-            if self._latch.latched.any():
-                self._clear.clear(np.ones(self.n, dtype=bool))
-                self._raised_by_geometry = by_geometry
-        latched = self._latch.latched.copy()
-        trusted = live & ~latched & (self._age > settings.clear_window)
-        trusted &= self._unseen <= COAST_TRUST_FRAMES
-        fit = self._fitter.fit(result.position_mm, trusted)
-        untrusted = ~trusted | ~seen
-        shift = np.full(self.n, np.nan)
-        if fit is not None and latched.any():
-            row = int(np.flatnonzero(latched)[0])
-            # A shift the deletion test raised is cleared by the same test (it needs no
-            # extrapolation from the others, which is poor for a fiducial far from a thin
-            # triangle of them); one only the innovations saw is cleared by its residual
-            # against the others' pose.
-            use_geometry = self._raised_by_geometry and geo_levels is not None
-            own_level = float(geo_levels[row]) if use_geometry and geo_levels is not None else None
-            shift[row] = self._update_clear(g, z_mm, fit, row, seen[row], own_level)
-            if not self._latch.latched[row]:
-                # Uncovered: its filters spent the cover following the shifted point and
-                # would take seconds to forget it; restart them from the next measurement.
-                cleared = np.zeros(self.n, dtype=bool)
-                cleared[row] = True
-                self.reset(cleared)
-
-        position, velocity, std = result.position_mm, result.velocity_mm_s, result.std_mm
-        pose = None
-        if fit is not None:
-            pose = PoseEstimate(fit.rotation, fit.translation_mm, fit.fre_mm, trusted)
-            # A trusted fiducial gated for a spike keeps its prediction (status rejected).
-            spiked = (status == _REJECTED) & trusted
-            rebuild = untrusted & ~spiked
-            if rebuild.any():
-                position, velocity, std = position.copy(), velocity.copy(), std.copy()
-                placed = map_geometry(fit, g)
-                position[rebuild] = placed[rebuild]
-                # The array is rigid: its trusted fiducials' mean velocity and their
-                # largest 1-σ stand in for a fiducial that has no filter of its own.
-                velocity[rebuild] = result.velocity_mm_s[trusted].mean(axis=0)
-                std[rebuild] = np.hypot(result.std_mm[trusted].max(axis=0), fit.fre_mm)
-                status = status.copy()
-                status[rebuild] = _RECONSTRUCTED
+        still_run = self.adaptive.still_run if self.adaptive is not None else 1 << 30
+        verdict = self.judge.judge(
+            FrameInputs(
+                z_mm, dt_s, result, status, live, moving, still_run, self._age, self._unseen
+            )
+        )
+        if verdict.restart.any():
+            self.reset(verdict.restart)
         return TrackResult(
-            position_mm=position,
-            velocity_mm_s=velocity,
-            std_mm=std,
+            position_mm=verdict.position_mm,
+            velocity_mm_s=verdict.velocity_mm_s,
+            std_mm=verdict.std_mm,
             nis=result.nis,
-            status=status,
-            occluded=self._latch.latched.copy(),
-            occlusion_shift_mm=np.where(self._latch.latched, shift, np.nan),
-            pose=pose,
-            geometry_alarm=self._geometry_alarm(settings, fit),
+            status=verdict.status,
+            occluded=verdict.occluded,
+            occlusion_shift_mm=verdict.occlusion_shift_mm,
+            pose=verdict.pose,
+            geometry_alarm=verdict.geometry_alarm,
             moving=moving,
         )
 
-    def _update_clear(
-        self,
-        g: FloatArray,
-        z_mm: FloatArray,
-        fit: RigidFit,
-        row: int,
-        seen: bool,
-        geometry_level: float | None,
-    ) -> float:
-        """Feed the latched fiducial's clearing test; returns its estimated shift, mm.
-
-        The shift is the window mean of its residual against the others' pose; the
-        clearing statistic is ``geometry_level`` when given, else that residual's.
-        """
-        leave_out = np.full((self.n, 3), np.nan)
-        if seen:
-            leave_out[row] = z_mm[row] - (fit.rotation @ g[row] + fit.translation_mm)
-        self._clear.push(leave_out)
-        mean = self._clear.mean()[row]
-        count = float(self._clear.count[row])
-        if count == 0:
-            return float("nan")
-        level = count * float(np.sum((mean / self._sigma) ** 2))
-        if geometry_level is not None:
-            level = geometry_level
-        if count >= self._clear.window // 2:
-            self._latch.update_clear(row, level)
-        return float(np.linalg.norm(mean))
-
-    def _push_detection(self, z_mm: FloatArray, result: StepResult, seen: BoolArray) -> None:
-        """Feed this frame's raw-fit residuals and measurements into the test windows."""
-        residual = np.full((self.n, 3), np.nan)
-        if self._deletion is not None and seen.all():
-            fit = self._fitter.fit(z_mm, self._all_rows)
-            if fit is not None:
-                # Whitened per tracker axis, then into the array frame (row vectors: r·R).
-                residual = (fit.residual_mm / self._sigma) @ fit.rotation
-        self._detect.push(residual)
-        self._steps.push(z_mm, result.position_mm, result.velocity_mm_s, result.std_mm)
-
-    def _jumps(self, dt_s: float) -> FloatArray:
-        """The step test's statistic per fiducial, 0 where it has none."""
-        stat = self._steps.statistic(dt_s)
-        jumps: FloatArray = np.where(np.isfinite(stat), stat, 0.0)
-        return jumps
-
-    def _deletion_levels(self) -> FloatArray | None:
-        """The deletion statistic of every fiducial over the window (χ², 3 dof), or None."""
-        count = self._detect.count
-        if self._deletion is None or count.min() < self._detect.window // 2:
-            return None
-        d, _ = self._deletion.statistics(self._detect.mean())
-        levels: FloatArray = d * count  # whitened window means have variance 1/count
-        return levels
-
-    def _candidate(
-        self, moving: bool, geo_levels: FloatArray | None, dt_s: float
-    ) -> tuple[int | None, float, bool]:
-        """The fiducial that best explains the windowed residuals, its statistic, and
-        whether geometry (rather than the innovations alone) named it.
-
-        Geometry first (the deletion test; near-ties go to the fiducial whose own
-        innovations jumped). On a still array the innovation test may also name a
-        fiducial on its own, which is how shifts the fit cannot see (along a coplanar
-        array's normal) are caught; it is ignored while moving, where model lag and
-        motion onsets also move innovations, and unless every other fiducial is quiet.
-        """
-        assert self.geometry is not None
-        jump: FloatArray | None = None  # the step test, computed only when it is needed
-        best: int | None = None
-        best_level = 0.0
-        by_geometry = False
-        if geo_levels is not None:
-            best = int(np.argmax(geo_levels))
-            ties = np.flatnonzero(geo_levels >= self.geometry.tie_ratio * geo_levels[best])
-            if ties.size > 1 and not moving:
-                # Geometry cannot tell these apart; the step test may, if it is clear.
-                jump = self._jumps(dt_s)
-                loud = ties[np.argmax(jump[ties])]
-                if jump[loud] > self.geometry.latch.off_level:
-                    best = int(loud)
-            best_level = float(geo_levels[best])
-            by_geometry = True
-        # The step test trusts the filter's past state: not while moving, nor in the
-        # first frames after the still model took over again (a restarted bank).
-        calm = not moving and (
-            self.adaptive is None or self.adaptive.still_run >= 2 * self._steps.window
-        )
-        if calm:
-            jump = self._jumps(dt_s) if jump is None else jump
-            loudest = int(np.argmax(jump))
-            others = np.delete(jump, loudest)
-            quiet = others.max(initial=0.0) < self.geometry.latch.off_level
-            if quiet and jump[loudest] > best_level:
-                best, best_level, by_geometry = loudest, float(jump[loudest]), False
-        return best, best_level, by_geometry
-
-    def _geometry_alarm(self, settings: GeometrySettings, fit: RigidFit | None) -> bool:
-        """FRE above ``fre_max_mm`` for ``fre_frames`` frames raises; as many below clear."""
-        if fit is not None:
-            over = fit.fre_mm > settings.fre_max_mm
-            self._fre_run = self._fre_run + 1 if over != self._alarm else 0
-            if self._fre_run >= settings.fre_frames:
-                self._alarm = over
-                self._fre_run = 0
-        return self._alarm
+    # -- geometry: occlusion, pose, reconstruction ----------------------------------------

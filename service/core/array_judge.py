@@ -1,0 +1,320 @@
+"""The array-level judgement: occlusion tests, rigid pose and reconstruction.
+
+``ArrayJudge.judge`` runs after the filters on every frame of an array with known
+geometry. Each frame with every fiducial seen, a windowed rigid-fit deletion test on the
+raw measurements names a shifted fiducial; on a still array the step test against each
+filter's past prediction (``occlusion.StepTest``) breaks geometric ties and catches
+shifts the fit cannot see (along a coplanar array's normal); ``occlusion.OcclusionLatch``
+adds hysteresis. The pose is then fitted to the trusted filtered positions and every
+untrusted fiducial (covered, missing, restarted) is reconstructed from it. See
+``docs/robustness.md`` for the statistics, thresholds and measured behaviour.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .geometry import DeletionTest, RigidFit, RigidFitter, map_geometry
+from .kalman import StepResult
+from .occlusion import LatchSettings, OcclusionLatch, StepTest, WindowMean
+from .status import RECONSTRUCTED, REJECTED
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
+
+#: Frames a fiducial may go unmeasured (spike rejections, a missed frame) and still
+#: enter the pose fit with its predicted position.
+COAST_TRUST_FRAMES = 2
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """``p_tracker = rotation · p_array + translation_mm`` fitted to trusted fiducials.
+
+    Attributes:
+        rotation: proper rotation matrix, (3, 3).
+        translation_mm: (3,), mm.
+        fre_mm: RMS residual of the fiducials used, mm.
+        used: which fiducials entered the fit, (N,).
+    """
+
+    rotation: FloatArray
+    translation_mm: FloatArray
+    fre_mm: float
+    used: BoolArray = field(repr=False)
+
+
+@dataclass(frozen=True)
+class GeometrySettings:
+    """The array's rigid geometry and the occlusion tests that use it.
+
+    Attributes:
+        geometry_mm: fiducials in the array frame, rows in the tracker's order, (N, 3) mm.
+        fre_max_mm: ``geometry`` alarm above this FRE of the trusted fit, mm.
+        fre_frames: consecutive frames above (or below) ``fre_max_mm`` to raise (clear).
+        detect_window: frames in the deletion test's window.
+        clear_window: frames in the window of a latched fiducial's own residual.
+        latch: raise/clear levels and frame counts.
+        tie_ratio: candidates whose deletion statistic is within this ratio of the best
+            are indistinguishable by geometry; the step test picks among them.
+    """
+
+    geometry_mm: FloatArray
+    fre_max_mm: float = 0.5
+    fre_frames: int = 20
+    detect_window: int = 20
+    clear_window: int = 20
+    latch: LatchSettings = field(default_factory=LatchSettings)
+    tie_ratio: float = 0.7
+
+
+class FrameInputs(NamedTuple):
+    """What the tracker hands the judge each frame (rows in the tracker's order).
+
+    Attributes:
+        z_mm: the measurements after the spike gate, (N, 3) mm, NaN rows unseen.
+        dt_s: time since the previous frame, s.
+        result: the output filter bank's step.
+        status: status codes so far (``status`` constants), (N,).
+        live: rows whose output filter holds a state, (N,).
+        moving: the adaptive filter is on its moving model.
+        still_run: frames the still model has been the output (large without one).
+        age: frames since each filter (re)started, (N,).
+        unseen: consecutive frames without a measurement used, (N,).
+    """
+
+    z_mm: FloatArray
+    dt_s: float
+    result: StepResult
+    status: NDArray[np.int8]
+    live: BoolArray
+    moving: bool
+    still_run: int
+    age: IntArray
+    unseen: IntArray
+
+
+class Judgement(NamedTuple):
+    """The judge's answer: published values (reconstructed rows replaced) and verdicts.
+
+    ``restart`` marks fiducials whose cover just came off: their filters followed the
+    shifted point and must be restarted by the tracker.
+    """
+
+    position_mm: FloatArray
+    velocity_mm_s: FloatArray
+    std_mm: FloatArray
+    status: NDArray[np.int8]
+    occluded: BoolArray
+    occlusion_shift_mm: FloatArray
+    pose: PoseEstimate | None
+    geometry_alarm: bool
+    restart: BoolArray
+
+
+class ArrayJudge:
+    """Occlusion tests, pose and reconstruction of one array with known geometry.
+
+    Args:
+        n: fiducials, in the tracker's row order.
+        settings: the geometry and the tests' settings.
+        r_mm2: measurement variance per axis, mm², (3,).
+    """
+
+    def __init__(self, n: int, settings: GeometrySettings, r_mm2: FloatArray) -> None:
+        if settings.geometry_mm.shape != (n, 3):
+            raise ValueError(f"geometry_mm must have shape ({n}, 3)")
+        self.n = n
+        self.settings = settings
+        self._fitter = RigidFitter(settings.geometry_mm)
+        self._all_rows = np.ones(n, dtype=bool)
+        self._deletion = DeletionTest.build(settings.geometry_mm, np.ones(n, dtype=bool))
+        self._latch = OcclusionLatch(n, settings.latch)
+        self._detect = WindowMean(n, settings.detect_window)
+        self._steps = StepTest(n, settings.detect_window, r_mm2)
+        self._clear = WindowMean(n, settings.clear_window)
+        self._fre_run = 0
+        self._alarm = False
+        self._raised_by_geometry = False
+        self._sigma = np.sqrt(r_mm2)
+
+    def drop(self, rows: BoolArray) -> None:
+        """Forget ``rows`` (their filters were reset)."""
+        self._latch.drop(rows)
+        for window in (self._detect, self._clear):
+            window.clear(rows)
+        self._steps.clear(rows)
+
+    def judge(self, frame: FrameInputs) -> Judgement:
+        """Run the occlusion tests, fit the pose and reconstruct, for one frame."""
+        settings = self.settings
+        g = settings.geometry_mm
+        z_mm, result, status, live = frame.z_mm, frame.result, frame.status, frame.live
+        seen = np.isfinite(z_mm).all(axis=1) & live
+        self._push_detection(z_mm, result, seen)
+        geo_levels = self._deletion_levels()
+        if not self._latch.latched.any():
+            candidate, level, by_geometry = self._candidate(frame, geo_levels)
+            self._latch.update_raise(candidate, level)
+            if self._latch.latched.any():
+                self._clear.clear(np.ones(self.n, dtype=bool))
+                self._raised_by_geometry = by_geometry
+        latched = self._latch.latched.copy()
+        trusted = live & ~latched & (frame.age > settings.clear_window)
+        trusted &= frame.unseen <= COAST_TRUST_FRAMES
+        fit = self._fitter.fit(result.position_mm, trusted)
+        untrusted = ~trusted | ~seen
+        shift = np.full(self.n, np.nan)
+        restart = np.zeros(self.n, dtype=bool)
+        if fit is not None and latched.any():
+            row = int(np.flatnonzero(latched)[0])
+            # A shift the deletion test raised is cleared by the same test (it needs no
+            # extrapolation from the others, which is poor for a fiducial far from a thin
+            # triangle of them); one only the step test saw is cleared by its residual
+            # against the others' pose.
+            use_geometry = self._raised_by_geometry and geo_levels is not None
+            own_level = float(geo_levels[row]) if use_geometry and geo_levels is not None else None
+            shift[row] = self._update_clear(g, z_mm, fit, row, seen[row], own_level)
+            if not self._latch.latched[row]:
+                # Uncovered: its filters spent the cover following the shifted point and
+                # would take seconds to forget it; restart them from the next measurement.
+                restart[row] = True
+
+        position, velocity, std = result.position_mm, result.velocity_mm_s, result.std_mm
+        pose = None
+        if fit is not None:
+            pose = PoseEstimate(fit.rotation, fit.translation_mm, fit.fre_mm, trusted)
+            # A trusted fiducial gated for a spike keeps its prediction (status rejected).
+            spiked = (status == REJECTED) & trusted
+            rebuild = untrusted & ~spiked
+            if rebuild.any():
+                position, velocity, std = position.copy(), velocity.copy(), std.copy()
+                placed = map_geometry(fit, g)
+                position[rebuild] = placed[rebuild]
+                # The array is rigid: its trusted fiducials' mean velocity and their
+                # largest 1-σ stand in for a fiducial that has no filter of its own.
+                velocity[rebuild] = result.velocity_mm_s[trusted].mean(axis=0)
+                std[rebuild] = np.hypot(result.std_mm[trusted].max(axis=0), fit.fre_mm)
+                status = status.copy()
+                status[rebuild] = RECONSTRUCTED
+        return Judgement(
+            position_mm=position,
+            velocity_mm_s=velocity,
+            std_mm=std,
+            status=status,
+            occluded=self._latch.latched.copy(),
+            occlusion_shift_mm=np.where(self._latch.latched, shift, np.nan),
+            pose=pose,
+            geometry_alarm=self._geometry_alarm(settings, fit),
+            restart=restart,
+        )
+
+    def _update_clear(
+        self,
+        g: FloatArray,
+        z_mm: FloatArray,
+        fit: RigidFit,
+        row: int,
+        seen: bool,
+        geometry_level: float | None,
+    ) -> float:
+        """Feed the latched fiducial's clearing test; returns its estimated shift, mm.
+
+        The shift is the window mean of its residual against the others' pose; the
+        clearing statistic is ``geometry_level`` when given, else that residual's.
+        """
+        leave_out = np.full((self.n, 3), np.nan)
+        if seen:
+            leave_out[row] = z_mm[row] - (fit.rotation @ g[row] + fit.translation_mm)
+        self._clear.push(leave_out)
+        mean = self._clear.mean()[row]
+        count = float(self._clear.count[row])
+        if count == 0:
+            return float("nan")
+        level = count * float(np.sum((mean / self._sigma) ** 2))
+        if geometry_level is not None:
+            level = geometry_level
+        if count >= self._clear.window // 2:
+            self._latch.update_clear(row, level)
+        return float(np.linalg.norm(mean))
+
+    def _push_detection(self, z_mm: FloatArray, result: StepResult, seen: BoolArray) -> None:
+        """Feed this frame's raw-fit residuals and measurements into the test windows."""
+        residual = np.full((self.n, 3), np.nan)
+        if self._deletion is not None and seen.all():
+            fit = self._fitter.fit(z_mm, self._all_rows)
+            if fit is not None:
+                # Whitened per tracker axis, then into the array frame (row vectors: r·R).
+                residual = (fit.residual_mm / self._sigma) @ fit.rotation
+        self._detect.push(residual)
+        self._steps.push(z_mm, result.position_mm, result.velocity_mm_s, result.std_mm)
+
+    def _jumps(self, dt_s: float) -> FloatArray:
+        """The step test's statistic per fiducial, 0 where it has none."""
+        stat = self._steps.statistic(dt_s)
+        jumps: FloatArray = np.where(np.isfinite(stat), stat, 0.0)
+        return jumps
+
+    def _deletion_levels(self) -> FloatArray | None:
+        """The deletion statistic of every fiducial over the window (χ², 3 dof), or None."""
+        count = self._detect.count
+        if self._deletion is None or count.min() < self._detect.window // 2:
+            return None
+        d, _ = self._deletion.statistics(self._detect.mean())
+        levels: FloatArray = d * count  # whitened window means have variance 1/count
+        return levels
+
+    def _candidate(
+        self, frame: FrameInputs, geo_levels: FloatArray | None
+    ) -> tuple[int | None, float, bool]:
+        """The fiducial that best explains the windowed residuals, its statistic, and
+        whether geometry (rather than the step test alone) named it.
+
+        Geometry first (the deletion test; near-ties go to the fiducial the step test
+        names clearly, on a still array). On a still array the step test may also name a
+        fiducial on its own, which is how shifts the fit cannot see (along a coplanar
+        array's normal) are caught; it is ignored while moving, where model lag and
+        motion onsets also move innovations, and unless every other fiducial is quiet.
+        """
+        moving, dt_s = frame.moving, frame.dt_s
+        jump: FloatArray | None = None  # the step test, computed only when it is needed
+        best: int | None = None
+        best_level = 0.0
+        by_geometry = False
+        if geo_levels is not None:
+            best = int(np.argmax(geo_levels))
+            ties = np.flatnonzero(geo_levels >= self.settings.tie_ratio * geo_levels[best])
+            if ties.size > 1 and not moving:
+                # Geometry cannot tell these apart; the step test may, if it is clear.
+                jump = self._jumps(dt_s)
+                loud = ties[np.argmax(jump[ties])]
+                if jump[loud] > self.settings.latch.off_level:
+                    best = int(loud)
+            best_level = float(geo_levels[best])
+            by_geometry = True
+        # The step test trusts the filter's past state: not while moving, nor in the
+        # first frames after the still model took over again (a restarted bank).
+        calm = not moving and frame.still_run >= 2 * self._steps.window
+        if calm:
+            jump = self._jumps(dt_s) if jump is None else jump
+            loudest = int(np.argmax(jump))
+            others = np.delete(jump, loudest)
+            quiet = others.max(initial=0.0) < self.settings.latch.off_level
+            if quiet and jump[loudest] > best_level:
+                best, best_level, by_geometry = loudest, float(jump[loudest]), False
+        return best, best_level, by_geometry
+
+    def _geometry_alarm(self, settings: GeometrySettings, fit: RigidFit | None) -> bool:
+        """FRE above ``fre_max_mm`` for ``fre_frames`` frames raises; as many below clear."""
+        if fit is not None:
+            over = fit.fre_mm > settings.fre_max_mm
+            self._fre_run = self._fre_run + 1 if over != self._alarm else 0
+            if self._fre_run >= settings.fre_frames:
+                self._alarm = over
+                self._fre_run = 0
+        return self._alarm
