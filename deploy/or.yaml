@@ -1,0 +1,136 @@
+# kf-service — the operating-room configuration.
+#
+#   kf-service --config deploy/or.yaml
+#
+# Every value below is the built-in default (tests/unit/test_deploy_configs.py checks
+# that this file and `ServiceConfig()` agree), so a key you delete keeps this value.
+# Units are in the key names or the comments; frames are camera frames (5 ms at 200 fps).
+# What the alerts and statuses mean for a navigation UI: docs/protocol.md. Why the
+# filter's numbers are what they are: docs/method.md and docs/robustness.md.
+
+filter:
+  # Process-noise model. `adaptive` (default): the paper's filter while the array is
+  # still, a white-jerk filter while it moves, switched once per array from the
+  # innovations of all its fiducials. `paper`: exactly the paper (deploy/paper.yaml).
+  # `white_jerk`: one white-jerk filter with q_jerk_mm2_s5. Default adaptive.
+  model: adaptive
+  # The paper's Q = q·I per axis block [p, v, a] (mm², (mm/s)², (mm/s²)²); used by
+  # `paper` and by `adaptive` while still. Default 1.0e-6.
+  q: 1.0e-6
+  # Spectral density of the white-jerk model, mm²/s⁵ (model `white_jerk` only).
+  # Default 1.0e4.
+  q_jerk_mm2_s5: 1.0e4
+  # Measurement-noise variance per axis x, y, z, mm² (std 0.15, 0.15, 0.21 mm: the
+  # depth axis of a stereo tracker is noisier). Calibrate yours from a still
+  # recording: `kf-report FILE.db --estimate-noise`. Default [0.0225, 0.0225, 0.0441].
+  r_mm2: [0.0225, 0.0225, 0.0441]
+  # Initial covariance diagonal for [p, v, a] when a fiducial is first seen
+  # (p = the measurement, v = a = 0), mm², (mm/s)², (mm/s²)². Default [1.0, 1.0, 1.0].
+  p0_diag: [1.0, 1.0, 1.0]
+
+  adaptive:
+    # White-jerk spectral density of the moving model, mm²/s⁵. Default 1.0e5.
+    moving_q_jerk_mm2_s5: 1.0e5
+    # Initial covariance of the moving model for [p, v, a], mm², (mm/s)², (mm/s²)²:
+    # wide in v and a, so a restart on a moving array does not believe it is still.
+    # Default [1.0, 1.0e4, 1.0e6].
+    moving_p0_diag: [1.0, 1.0e4, 1.0e6]
+    # Switch to the moving model when the smoothed, trimmed mean NIS of the still
+    # model's fiducials (about 2.3 when still; 3 degrees of freedom) exceeds this.
+    # Dimensionless. Default 6.0.
+    enter_nis: 6.0
+    # Weight of the newest frame in that NIS average (EWMA), 0 < w ≤ 1. Default 0.3.
+    smoothing: 0.3
+    # Back to still once the moving model's median fiducial speed stays below this,
+    # mm/s, ...  Default 5.0.
+    still_speed_mm_s: 5.0
+    # ... for this many frames. Default 20.
+    still_frames: 20
+    # Frames the restarted still model runs before its output is used. Default 60.
+    settle_frames: 60
+
+  gate:
+    # Reject single-frame spikes (a cover being placed or removed). null = on for
+    # every model except `paper`. Default null.
+    enabled: null
+    # A measurement whose predicted NIS (χ², 3 dof) exceeds this is rejected for the
+    # frame (status `rejected`): by chance 1.4e-6 per test. Default 30.0.
+    nis_gate: 30.0
+    # Never reject a fiducial more than this many frames in a row: a lasting step is
+    # for the occlusion tests. Default 2.
+    max_consecutive: 2
+
+  occlusion:
+    # Occlusion tests, pose and reconstruction, for arrays listed under `arrays`.
+    # null = on for every model except `paper`. Default null.
+    enabled: null
+    # Frames averaged by the geometric (deletion) test. Default 20.
+    detect_window: 20
+    # Frames averaged when judging that a cover is gone. Default 20.
+    clear_window: 20
+    # Raise `occluded` when a fiducial's test statistic (χ², 3 dof) stays above this
+    # for confirm_frames. Dimensionless. Default 30.0.
+    on_level: 30.0
+    # Clear it when the statistic stays below this for clear_frames. Default 12.0.
+    off_level: 12.0
+    # Consecutive frames above on_level before `occluded` is raised. Default 3.
+    confirm_frames: 3
+    # Consecutive frames below off_level before it is cleared. Default 5.
+    clear_frames: 5
+    # When another fiducial's geometric statistic is within this fraction of the
+    # largest, geometry cannot tell them apart and the step test decides. Default 0.7.
+    tie_ratio: 0.7
+    # Frames the fit residual must stay above the array's fre_max_mm before the
+    # `geometry` alert. Default 20.
+    fre_frames: 20
+
+alerts:
+  # Frames a fiducial seen before may be absent before `missing` is raised. Default 2.
+  missing_after_frames: 2
+  # Absent for more than this many frames: `lost`; its filter is dropped and restarts
+  # when the fiducial returns. Default 40 (0.2 s at 200 fps).
+  lost_after_frames: 40
+  # Seconds without any frame of an array before `stale` (checked by a timer).
+  # Default 0.1.
+  stale_after_s: 0.1
+
+zenoh:
+  # `peer` needs no router (default); `client` goes through the routers in `connect`.
+  mode: peer
+  # Endpoints to listen on, e.g. ["tcp/0.0.0.0:7447"]. Default [].
+  listen: []
+  # Endpoints to connect to, e.g. ["tcp/tracker-host:7447"]. Default [].
+  connect: []
+  # Find peers on the LAN by UDP multicast. Naming an endpoint on the command line
+  # turns it off for that run. Default true.
+  multicast_scouting: true
+  # Zenoh's low-latency unicast transport (no batching, no priority lanes). Every peer
+  # of the session must set it alike. Default false; see docs/benchmarks.md.
+  low_latency: false
+  # A Zenoh JSON5 configuration for everything else (TLS, routers, ...), relative to
+  # this file; the keys above are applied on top of it. Default null.
+  config_file: null
+  # Key prefix: {prefix}/raw/..., {prefix}/filtered/..., {prefix}/alerts/... Default kf.
+  prefix: kf
+
+metrics:
+  # Prometheus HTTP port (--metrics-port overrides it; 0 = any free port). Default 9464.
+  port: 9464
+  # Address the metrics endpoint binds to. Default 0.0.0.0.
+  bind: 0.0.0.0
+
+# Arrays with a known geometry get a pose, occlusion detection and reconstruction of
+# missing or covered fiducials. `name` matches the {array} key segment; fiducials are
+# {id: [x, y, z]} in mm in the array's own frame; fre_max_mm (default 0.5) is the fit
+# residual above which `geometry` is raised. Arrays not listed are filtered fiducial
+# by fiducial. Default: none. Example (the paper's simulated array):
+#
+# arrays:
+#   - name: femur
+#     fiducials:
+#       1: [-157.5, 157.5, 0.0]
+#       2: [192.5, -172.5, 0.0]
+#       3: [72.5, -152.5, 0.0]
+#       4: [92.5, -132.5, 0.0]
+#     fre_max_mm: 0.5
+arrays: []
