@@ -95,7 +95,7 @@ alerts:
   stale_after_s: 0.1
 
 zenoh:
-  # `peer` needs no router (default); `client` goes through the routers in `connect`.
+  # `peer` needs no router; `client` goes through the routers in `connect`. Default peer.
   mode: peer
   # Endpoints to listen on, e.g. ["tcp/0.0.0.0:7447"]. Default [].
   listen: []
