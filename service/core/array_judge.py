@@ -86,6 +86,7 @@ class FrameInputs(NamedTuple):
         still_run: frames the still model has been the output (large without one).
         age: frames since each filter (re)started, (N,).
         unseen: consecutive frames without a measurement used, (N,).
+        measured_mm: the measurements before the spike gate, (N, 3) mm; None = as z_mm.
     """
 
     z_mm: FloatArray
@@ -97,6 +98,7 @@ class FrameInputs(NamedTuple):
     still_run: int
     age: IntArray
     unseen: IntArray
+    measured_mm: FloatArray | None = None
 
 
 class Judgement(NamedTuple):
@@ -180,6 +182,12 @@ class ArrayJudge:
             use_geometry = self._raised_by_geometry and geo_levels is not None
             own_level = float(geo_levels[row]) if use_geometry and geo_levels is not None else None
             shift[row] = self._update_clear(g, z_mm, fit, row, seen[row], own_level)
+            if not np.isfinite(shift[row]) and frame.measured_mm is not None:
+                # Raised on a frame whose measurement the spike gate held back (a step
+                # trips it for a frame or two): size the shift from the measurement
+                # itself rather than raise the alert without a value.
+                placed_row = fit.rotation @ g[row] + fit.translation_mm
+                shift[row] = float(np.linalg.norm(frame.measured_mm[row] - placed_row))
             if not self._latch.latched[row]:
                 # Uncovered: its filters spent the cover following the shifted point and
                 # would take seconds to forget it; restart them from the next measurement.

@@ -154,6 +154,7 @@ class ArrayTracker:
 
     def step(self, z_mm: FloatArray, dt_s: float) -> TrackResult:
         """Track one frame: ``z_mm`` (N, 3) mm with NaN rows for unseen fiducials."""
+        measured_mm = z_mm
         rejected = np.zeros(self.n, dtype=bool)
         if self.gate is not None:
             prior = predict(self._output_bank(), dt_s)
@@ -195,7 +196,16 @@ class ArrayTracker:
         still_run = self.adaptive.still_run if self.adaptive is not None else 1 << 30
         verdict = self.judge.judge(
             FrameInputs(
-                z_mm, dt_s, result, status, live, moving, still_run, self._age, self._unseen
+                z_mm,
+                dt_s,
+                result,
+                status,
+                live,
+                moving,
+                still_run,
+                self._age,
+                self._unseen,
+                measured_mm,
             )
         )
         if verdict.restart.any():

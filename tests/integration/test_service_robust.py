@@ -236,14 +236,11 @@ def test_a_covered_fiducial_is_named_reconstructed_and_cleared(
     assert service.sample("kf_alerts_total", 'kind="geometry"') == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the occluded alert's value is null when the covered fiducial's measurement "
-    "is gated on the frame the latch rises (array_judge clears the shift window then)",
-)
 def test_the_occluded_alert_always_carries_the_shift(
     start_kf_service: Callable[..., RunningService],
 ) -> None:
+    # Seed 5: the spike gate holds the covered fiducial's measurement back on the very
+    # frame the latch rises, so the shift must come from the measurement itself.
     scenario = generate(seed=5, duration_s=2.0, start_s=1.0, cover_s=0.5, fiducial=4, shift_mm=1.0)
     service = start_kf_service(geometry_yaml(scenario))
     got = replay(service, scenario)
