@@ -74,7 +74,8 @@ class Service:
         self._started_s = time.monotonic()
         self._log = RateLimitedLog(log)
         stale_s = self.config.alerts.stale_after_s
-        #: How often the timer looks for stale streams: a fifth of the stale limit.
+        #: How often the timer looks for stale streams: a fifth of the stale limit, and
+        #: at least every 20 ms.
         self.tick_period_s = min(0.02, stale_s / 5.0)
 
     # -- life cycle ---------------------------------------------------------------------
@@ -106,9 +107,9 @@ class Service:
             self._reject(key, FrameRejectedError("malformed", str(exc)))
             return
         try:
-            stream = self._stream(tracker, array)
+            stream = self._streams.get((tracker, array))
             if stream is None:
-                self._reject(key, FrameRejectedError("invalid", "too many streams"))
+                self._first_frame(key, tracker, array, frame, arrival_ns)
                 return
             with stream.lock:
                 outcome = stream.pipeline.on_frame(frame, time.monotonic_ns())
@@ -127,7 +128,12 @@ class Service:
         self.metrics.count_dropped(outcome.dropped)
         if outcome.restarted:
             self.metrics.stream_restarts.inc()
-            log.info("%s: tracker restarted (seq 0 after a later t_ns)", key)
+            log.info("%s: stream restarted at seq %d: filters re-initialised", key, frame.seq)
+        if outcome.ignored_ids:
+            self._log.warning(
+                "unknown_fiducial",
+                f"{key}: ids {outcome.ignored_ids} are not in the array's geometry: ignored",
+            )
         assert outcome.filtered is not None
         t_pub_ns = time.time_ns()
         stream.publish(encode(msgspec.structs.replace(outcome.filtered, t_pub_ns=t_pub_ns)))
@@ -158,24 +164,39 @@ class Service:
                 alert.message,
             )
 
-    def _stream(self, tracker: str, array: str) -> _Stream | None:
-        stream = self._streams.get((tracker, array))
-        if stream is not None:
-            return stream
+    def _first_frame(
+        self, key: str, tracker: str, array: str, frame: RawFrame, arrival_ns: int
+    ) -> None:
+        """A stream is created by its first *accepted* frame, never by garbage."""
         with self._streams_lock:
             stream = self._streams.get((tracker, array))
             if stream is None:
                 if len(self._streams) >= MAX_STREAMS or self._bus is None:
-                    return None
+                    self._reject(key, FrameRejectedError("invalid", "too many streams"))
+                    return
                 config = self.config
+                geometry = next((a for a in config.arrays if a.name == array), None)
                 pipeline = ArrayPipeline(
-                    tracker, array, config, lambda ids: build_tracker(config, array, ids)
+                    tracker,
+                    array,
+                    config,
+                    lambda ids: build_tracker(config, array, ids),
+                    fixed_ids=list(geometry.fiducials) if geometry is not None else None,
                 )
+                outcome = pipeline.on_frame(frame, time.monotonic_ns())
+                if outcome.rejected is not None:
+                    self._reject(key, outcome.rejected)
+                    return
                 publish = self._bus.publisher(stream_key(self.prefix, "filtered", tracker, array))
                 stream = _Stream(pipeline, publish)
-                self._streams[(tracker, array)] = stream
-                log.info("tracking %s/%s", tracker, array)
-        return stream
+                with stream.lock:
+                    self._streams[(tracker, array)] = stream
+                    log.info("tracking %s/%s", tracker, array)
+                    self._emit(key, stream, frame, outcome, arrival_ns)
+                return
+        with stream.lock:  # another thread created it meanwhile
+            self._emit(key, stream, frame, stream.pipeline.on_frame(frame, time.monotonic_ns()),
+                       arrival_ns)  # fmt: skip
 
     # -- the timer ---------------------------------------------------------------------------
 
@@ -183,11 +204,11 @@ class Service:
         """Raise ``stale`` where a stream went silent; refresh the gauges."""
         tracked = 0
         for stream in list(self._streams.values()):
-            with stream.lock:
+            with stream.lock:  # publish under the lock: a frame's clear must not overtake
                 alerts = stream.pipeline.on_tick(time.monotonic_ns())
                 tracked += stream.pipeline.live_filters
-            if alerts and self._accepting:
-                self._publish_alerts(stream.pipeline, alerts)
+                if alerts and self._accepting:
+                    self._publish_alerts(stream.pipeline, alerts)
         self.metrics.tracked_fiducials.set(tracked)
         self.metrics.arrays.set(len(self._streams))
 

@@ -37,6 +37,18 @@ from .wire import (
 
 #: Coordinates beyond this are not a tracker's measurement (mm, any axis).
 MAX_ABS_COORD_MM = 10_000.0
+#: More fiducials than this in a frame, or in one stream, is not a surgical array.
+MAX_FIDUCIALS = 64
+#: A frame whose capture time runs this much further ahead than its arrival did is a
+#: broken clock, not a pause: accepting it would make every later frame "in the past".
+MAX_CLOCK_LEAD_S = 60.0
+#: The fastest frame rate a seq gap is believed for (frames per second), and a floor.
+MAX_FRAME_RATE_HZ = 1000.0
+MIN_PLAUSIBLE_GAP = 10_000
+#: Consecutive frames, each following the one before, that the sequence rules reject
+#: before the service believes them over its memory (a clock stepped back, a seq that
+#: jumped): the stream is then taken as restarted. 0.1 s at 200 fps.
+RESYNC_FRAMES = 20
 _NOT_SEEN = (math.nan, math.nan, math.nan)
 STATUS_NAMES: tuple[Status, ...] = (
     "init", "tracking", "coasting", "rejected", "reconstructed", "lost",
@@ -74,6 +86,8 @@ class FrameOutcome:
     rejected: FrameRejectedError | None = None
     dropped: int = 0
     restarted: bool = False
+    #: Fiducial ids the frame carried that the array's configured geometry lacks.
+    ignored_ids: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -103,6 +117,8 @@ def check_frame(frame: RawFrame) -> tuple[list[int], FloatArray, BoolArray]:
         raise FrameRejectedError("invalid", f"negative seq {frame.seq}")
     if not frame.fiducials:
         raise FrameRejectedError("invalid", "no fiducials")
+    if len(frame.fiducials) > MAX_FIDUCIALS:
+        raise FrameRejectedError("invalid", f"{len(frame.fiducials)} fiducials (> {MAX_FIDUCIALS})")
     ids = [f.id for f in frame.fiducials]
     if len(set(ids)) != len(ids):
         raise FrameRejectedError("invalid", f"duplicate fiducial ids in {ids}")
@@ -134,11 +150,16 @@ class ArrayPipeline:
         array_name: str,
         config: ServiceConfig,
         make_tracker: TrackerFactory,
+        fixed_ids: list[int] | None = None,
     ) -> None:
         self.tracker_name = tracker_name
         self.array_name = array_name
         self._alerts_cfg = config.alerts
         self._make_tracker = make_tracker
+        #: The configured geometry's ids: then these are the rows, and others are ignored.
+        self._fixed_ids = list(fixed_ids) if fixed_ids else None
+        #: Rejected frames that follow each other: (count, last seq, last t_ns).
+        self._resync: tuple[int, int, int] = (0, -1, 0)
         self.ids: list[int] = []
         self._row: dict[int, int] = {}
         self._tracker: ArrayTracker | None = None
@@ -163,10 +184,18 @@ class ArrayPipeline:
         outcome = FrameOutcome()
         try:
             ids, z_frame, seen_frame = check_frame(frame)
-            gap = self._check_sequence(frame)
+            ids, z_frame, seen_frame, outcome.ignored_ids = self._known(ids, z_frame, seen_frame)
         except FrameRejectedError as rejected:
             outcome.rejected = rejected
             return outcome
+        try:
+            gap = self._check_sequence(frame, arrival_ns)
+        except FrameRejectedError as rejected:
+            if not self._believe_after_rejection(frame):
+                outcome.rejected = rejected
+                return outcome
+            gap = None  # the stream has clearly moved on: start again from here
+        self._resync = (0, -1, 0)
         if gap is None:  # the tracker restarted: begin again from this frame
             outcome.restarted = True
             outcome.alerts += self._clear_all(frame, "stream restarted")
@@ -225,7 +254,32 @@ class ArrayPipeline:
 
     # -- acceptance ---------------------------------------------------------------------
 
-    def _check_sequence(self, frame: RawFrame) -> int | None:
+    def _known(
+        self, ids: list[int], z_mm: FloatArray, seen: BoolArray
+    ) -> tuple[list[int], FloatArray, BoolArray, list[int]]:
+        """Drop ids outside the configured geometry; refuse a stream that grows too big."""
+        if self._fixed_ids is not None:
+            unknown = [i for i in ids if i not in self._fixed_ids]
+            if unknown:
+                keep = np.array([i not in unknown for i in ids])
+                kept = [i for i in ids if i not in unknown]
+                if not kept:
+                    raise FrameRejectedError("invalid", f"no configured fiducial in {ids}")
+                return kept, z_mm[keep], seen[keep], unknown
+            return ids, z_mm, seen, []
+        new = sum(i not in self._row for i in ids)
+        if new and len(self.ids) + new > MAX_FIDUCIALS:
+            raise FrameRejectedError("invalid", f"stream would exceed {MAX_FIDUCIALS} fiducials")
+        return ids, z_mm, seen, []
+
+    def _believe_after_rejection(self, frame: RawFrame) -> bool:
+        """Count rejected frames that follow each other; True once there are enough."""
+        count, seq, t_ns = self._resync
+        follows = count > 0 and 0 < frame.seq - seq <= MIN_PLAUSIBLE_GAP and frame.t_ns > t_ns
+        self._resync = (count + 1 if follows else 1, frame.seq, frame.t_ns)
+        return self._resync[0] >= RESYNC_FRAMES
+
+    def _check_sequence(self, frame: RawFrame, arrival_ns: int) -> int | None:
         """Frames skipped before this one, None for a tracker restart; or raise."""
         if self.last_seq < 0:
             return 0
@@ -237,7 +291,18 @@ class ArrayPipeline:
             raise FrameRejectedError("out_of_order", f"seq {frame.seq} after {self.last_seq}")
         if frame.t_ns <= self.last_t_ns:
             raise FrameRejectedError("invalid", f"t_ns {frame.t_ns} not after {self.last_t_ns}")
-        return frame.seq - self.last_seq - 1
+        capture_gap_s = (frame.t_ns - self.last_t_ns) * 1e-9
+        arrival_gap_s = (arrival_ns - (self.last_arrival_ns or arrival_ns)) * 1e-9
+        if capture_gap_s > arrival_gap_s + MAX_CLOCK_LEAD_S:
+            raise FrameRejectedError(
+                "invalid", f"t_ns {capture_gap_s:.0f} s ahead, after {arrival_gap_s:.1f} s"
+            )
+        skipped = frame.seq - self.last_seq - 1
+        if skipped > max(MIN_PLAUSIBLE_GAP, MAX_FRAME_RATE_HZ * capture_gap_s):
+            raise FrameRejectedError(
+                "invalid", f"seq jumps by {skipped + 1} in {capture_gap_s:.3f} s"
+            )
+        return skipped
 
     def _reset_stream(self) -> None:
         self.ids, self._row, self._tracker, self._tracks = [], {}, None, []
@@ -247,6 +312,8 @@ class ArrayPipeline:
 
     def _ensure_rows(self, ids: list[int]) -> None:
         """Give every fiducial id a row; a new id rebuilds the tracker with all ids."""
+        if self._tracker is None and self._fixed_ids is not None:
+            ids = self._fixed_ids  # every configured fiducial has its row from the start
         new = [i for i in ids if i not in self._row]
         if not new and self._tracker is not None:
             return

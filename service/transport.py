@@ -1,7 +1,7 @@
 """The bus: the only module that imports zenoh.
 
 It opens a session from the flags every kf command shares (``--mode``, ``--listen``,
-``--connect``, ``--zenoh-config``, ``--no-scouting``) and hands out the few things the
+``--connect``) and the daemon's ``zenoh`` configuration section, and hands out the few things the
 service and its clients use: publishers, subscribers with a callback, a liveliness
 token and a queryable. Everything is undeclared when the session closes.
 """
@@ -165,12 +165,16 @@ class Bus:
         return put
 
     def put(self, key: str, payload: bytes) -> None:
-        """Publish once on ``key`` without declaring a publisher (rare keys: alerts)."""
+        """Publish once on ``key`` without declaring a publisher (rare keys: alerts).
+
+        Alerts are edges, sent once: a dropped one would leave a UI wrong until it asks
+        the state queryable, so these block rather than drop on a congested link.
+        """
         self.session.put(
             key,
             payload,
             encoding=zenoh.Encoding(ENCODING),
-            congestion_control=zenoh.CongestionControl.DROP,
+            congestion_control=zenoh.CongestionControl.BLOCK,
             priority=zenoh.Priority.REAL_TIME,
             express=True,
         )

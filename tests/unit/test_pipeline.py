@@ -187,3 +187,63 @@ def test_a_new_fiducial_id_joins_the_stream() -> None:
     outcome = pipeline.on_frame(frame(2, three), arrival_ns=0)
     assert outcome.filtered is not None
     assert [f.id for f in outcome.filtered.fiducials] == [1, 2, 3]
+
+
+def test_a_far_future_t_ns_is_invalid_and_does_not_shut_the_stream_out() -> None:
+    pipeline = make_pipeline()
+    feed(pipeline, [frame(0), frame(1)])
+    future = frame(2, t_ns=T0_NS + 3600 * 10**9)  # an hour ahead, 5 ms after the last
+    outcome = pipeline.on_frame(future, arrival_ns=2 * PERIOD_NS)
+    assert outcome.rejected is not None and outcome.rejected.reason == "invalid"
+    assert pipeline.on_frame(frame(2), arrival_ns=2 * PERIOD_NS).filtered is not None
+
+
+def test_an_implausible_seq_jump_is_invalid() -> None:
+    pipeline = make_pipeline()
+    feed(pipeline, [frame(0), frame(1)])
+    jump = frame(10**15, t_ns=T0_NS + 2 * PERIOD_NS)
+    outcome = pipeline.on_frame(jump, arrival_ns=2 * PERIOD_NS)
+    assert outcome.rejected is not None and outcome.rejected.reason == "invalid"
+    assert outcome.dropped == 0
+    assert pipeline.on_frame(frame(2), arrival_ns=2 * PERIOD_NS).filtered is not None
+
+
+def test_a_clock_stepped_back_is_believed_after_resync_frames() -> None:
+    from kf_service.pipeline import RESYNC_FRAMES
+
+    pipeline = make_pipeline()
+    feed(pipeline, [frame(k) for k in range(10)])
+    back = T0_NS - 10**9  # the tracker's clock stepped back one second
+    outcomes = [
+        pipeline.on_frame(frame(10 + k, t_ns=back + k * PERIOD_NS), arrival_ns=0)
+        for k in range(RESYNC_FRAMES)
+    ]
+    assert all(o.rejected is not None for o in outcomes[:-1])
+    assert outcomes[-1].restarted and outcomes[-1].filtered is not None
+    after = pipeline.on_frame(frame(10 + RESYNC_FRAMES, t_ns=back + RESYNC_FRAMES * PERIOD_NS), 0)
+    assert after.filtered is not None and after.rejected is None
+
+
+def test_too_many_fiducials_are_invalid() -> None:
+    from kf_service.pipeline import MAX_FIDUCIALS
+
+    pipeline = make_pipeline()
+    many = {i: (float(i), 0.0, 1000.0) for i in range(MAX_FIDUCIALS + 1)}
+    outcome = pipeline.on_frame(frame(0, many), arrival_ns=0)
+    assert outcome.rejected is not None and outcome.rejected.reason == "invalid"
+    assert pipeline.ids == []
+
+
+def test_an_array_with_geometry_keeps_its_rows_and_ignores_stray_ids() -> None:
+    cfg = ServiceConfig()
+    pipeline = ArrayPipeline(
+        "trk", "arr", cfg, lambda ids: build_tracker(cfg, "arr", ids), fixed_ids=[1, 2, 3]
+    )
+    first = pipeline.on_frame(frame(0, {1: (0.0, 0.0, 1000.0), 2: (50.0, 0.0, 1000.0)}), 0)
+    assert first.filtered is not None
+    assert [f.id for f in first.filtered.fiducials] == [1, 2, 3]  # 3 has its row already
+    stray = {1: (0.0, 0.0, 1000.0), 2: (50.0, 0.0, 1000.0), 77: (9.0, 9.0, 999.0)}
+    outcome = pipeline.on_frame(frame(1, stray), arrival_ns=PERIOD_NS)
+    assert outcome.ignored_ids == [77] and outcome.filtered is not None
+    assert [f.id for f in outcome.filtered.fiducials] == [1, 2, 3]
+    assert {f.status for f in outcome.filtered.fiducials[:2]} == {"tracking"}
