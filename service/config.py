@@ -13,15 +13,46 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
-from .transport import BusSettings
+from .bus_settings import BusSettings
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-Vector3 = tuple[float, float, float]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Vector3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
 PositiveVector3 = tuple[PositiveFloat, PositiveFloat, PositiveFloat]
 
 _KEY_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """A safe YAML loader that refuses a key given twice in one mapping.
+
+    Plain PyYAML keeps the last of two equal keys, so a second ``alerts:`` section would
+    silently replace the first.
+    """
+
+
+def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode) -> dict[object, object]:
+    seen: set[object] = set()
+    for key_node, _value in node.value:
+        key = loader.construct_object(key_node)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"key {key!r} appears twice", key_node.start_mark
+            )
+        seen.add(key)
+    return loader.construct_mapping(node)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
 
 
 class ConfigError(ValueError):
@@ -113,6 +144,12 @@ class AlertConfig(_Section):
     missing_after_frames: int = Field(2, ge=1)
     lost_after_frames: int = Field(40, ge=1)
     stale_after_s: PositiveFloat = 0.1
+
+    @model_validator(mode="after")
+    def _missing_before_lost(self) -> AlertConfig:
+        if self.missing_after_frames > self.lost_after_frames:
+            raise ValueError("missing_after_frames must not exceed lost_after_frames")
+        return self
 
 
 class ZenohConfig(_Section):
@@ -214,7 +251,7 @@ def load_config(path: Path) -> LoadedConfig:
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
     try:
-        document = yaml.safe_load(text)
+        document = yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader: no objects
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
     if document is None:
@@ -226,5 +263,8 @@ def load_config(path: Path) -> LoadedConfig:
     except ValidationError as exc:
         lines = [f"{path}: {_field_path(err['loc'])}: {err['msg']}" for err in exc.errors()]
         raise ConfigError("\n".join(lines)) from exc
+    config_file = service.zenoh.bus_settings(path.parent).config_file
+    if config_file is not None and not config_file.is_file():
+        raise ConfigError(f"{path}: zenoh.config_file: no such file: {config_file}")
     digest = hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
     return LoadedConfig(path=path, digest=digest, service=service)

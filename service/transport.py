@@ -12,43 +12,26 @@ import argparse
 import contextlib
 import json
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import zenoh
 
+from .bus_settings import BusSettings, Mode
 from .wire import ENCODING
 
-Mode = Literal["peer", "client"]
+__all__ = [
+    "Bus",
+    "BusError",
+    "BusSettings",
+    "Mode",
+    "add_bus_arguments",
+    "settings_from_args",
+    "zenoh_config",
+]
 
 
 class BusError(RuntimeError):
     """The Zenoh session could not be opened or configured."""
-
-
-@dataclass(frozen=True)
-class BusSettings:
-    """How to join the bus.
-
-    Attributes:
-        mode: ``peer`` (default; needs no router) or ``client`` (through a router).
-        listen: endpoints to listen on, e.g. ``tcp/127.0.0.1:7447``.
-        connect: endpoints to connect to.
-        multicast_scouting: discover peers by UDP multicast (off in tests).
-        low_latency: Zenoh's low-latency unicast transport (no batching, no QoS
-            lanes); every peer of the session must set it alike.
-        config_file: a Zenoh JSON5 file for everything else (TLS, routers, ...);
-            the settings above are applied on top of it.
-    """
-
-    mode: Mode = "peer"
-    listen: tuple[str, ...] = ()
-    connect: tuple[str, ...] = ()
-    multicast_scouting: bool = True
-    low_latency: bool = False
-    config_file: Path | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:

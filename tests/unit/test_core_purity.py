@@ -36,3 +36,12 @@ def test_core_sources_import_only_pure_modules() -> None:
                 continue
             offenders += [f"{path.name}: {n}" for n in names if n.split(".")[0] not in ALLOWED]
     assert offenders == []
+
+
+def test_the_pipeline_loads_neither_the_bus_nor_the_metrics() -> None:
+    code = (
+        "import sys, kf_service.pipeline, kf_service.assembly;"
+        "print(sorted({'zenoh', 'prometheus_client'} & set(sys.modules)))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+    assert out.stdout.strip() == "[]"
