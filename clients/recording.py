@@ -18,6 +18,7 @@ described for people (and plain SQL) in ``docs/recording.md``. Tables:
 
 from __future__ import annotations
 
+import re
 import sqlite3
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -136,7 +137,7 @@ def _alert_key(prefix: str, key: str) -> tuple[str, str, int | None]:
     parts = key[len(head) :].split("/") if key.startswith(head) else []
     if len(parts) == 2 and all(parts):
         return parts[0], parts[1], None
-    if len(parts) == 3 and all(parts) and parts[2].isdigit():
+    if len(parts) == 3 and all(parts) and re.fullmatch(r"-?[0-9]+", parts[2]):
         return parts[0], parts[1], int(parts[2])
     raise KeyExpressionError(f"key {key!r} is not {head}{{tracker}}/{{array}}[/{{fiducial}}]")
 

@@ -1,7 +1,9 @@
 """``kf-sim --demo``: a newcomer's first run, from nothing to the paper's table.
 
-It looks for a running kf-service (a liveliness token on ``{prefix}/service/*``, 1 s);
-if there is none it starts one on loopback (built-in defaults, which equal
+With ``--connect``/``--listen`` it looks there for a running kf-service (a liveliness
+token on ``{prefix}/service/*``, 1 s) and uses it; without them, or if none answers, it
+never goes looking on the network (the theatre's own service must not receive simulated
+frames) and starts its own on loopback (built-in defaults, which equal
 ``deploy/or.yaml``, with scouting off and metrics on a free port), streams the
 ``paper`` scenario with truth, prints a live line per second, and ends with the
 paper's table computed from the filtered frames that came back, next to the paper's
@@ -398,11 +400,14 @@ def stream(bus: Bus, args: argparse.Namespace, stop: Callable[[], bool]) -> int:
 
 def run_demo(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
     """The whole demo; exit 0, or 1 when the service it starts does not come up."""
-    with Bus(settings_from_args(args)) as bus:
-        running = bus.alive(f"{args.prefix}/service/*", timeout_s=1.0)
-        if running:
-            print(f"kf-sim demo: using the running kf-service {running[0]}", flush=True)
-            return stream(bus, args, stop)
+    # Only a service named on the command line is used: a demo must never find the
+    # theatre's own kf-service by multicast and stream simulated frames into it.
+    if args.connect or args.listen:
+        with Bus(settings_from_args(args)) as bus:
+            running = bus.alive(f"{args.prefix}/service/*", timeout_s=1.0)
+            if running:
+                print(f"kf-sim demo: using the running kf-service {running[0]}", flush=True)
+                return stream(bus, args, stop)
     with (
         tempfile.TemporaryDirectory(prefix="kf-demo-") as tmp,
         started_service(args.prefix, Path(tmp)) as service,
