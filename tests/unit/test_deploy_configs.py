@@ -5,7 +5,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from kf_service.config import FilterConfig, ServiceConfig, load_config
+import pytest
+
+from kf_service.config import ServiceConfig, load_config
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 
@@ -33,7 +35,6 @@ def test_or_yaml_comments_every_key_with_its_default() -> None:
 def test_paper_yaml_is_exactly_the_paper() -> None:
     f = load_config(DEPLOY / "paper.yaml").service.filter
     assert f.model == "paper" and f.q == 1e-6
-    assert f.r_mm2 == (0.15**2, 0.15**2, 0.21**2) or f.r_mm2 == (0.0225, 0.0225, 0.0441)
+    assert f.r_mm2 == pytest.approx((0.15**2, 0.15**2, 0.21**2), rel=1e-12)
     assert f.p0_diag == (1.0, 1.0, 1.0)
     assert not f.gate_on and not f.occlusion_on
-    assert isinstance(f, FilterConfig)

@@ -8,7 +8,7 @@ import pytest
 from kf_service.assembly import build_tracker
 from kf_service.config import AlertConfig, ServiceConfig
 from kf_service.pipeline import ArrayPipeline, FrameOutcome
-from kf_service.wire import Alert, RawFiducial, RawFrame
+from kf_service.wire import RawFiducial, RawFrame
 
 PERIOD_NS = 5_000_000
 T0_NS = 1_700_000_000_000_000_000
@@ -176,7 +176,7 @@ def test_state_lists_fiducials_and_active_alerts() -> None:
     state = pipeline.state()
     assert state.last_seq == 2
     assert [(f.id, f.status) for f in state.fiducials] == [(1, "tracking"), (2, "coasting")]
-    assert all(isinstance(a, Alert) and a.active for a in pipeline.active.values())
+    assert all(a.active and a.kind == "missing" for a in pipeline.active.values())
     assert list(pipeline.active) == [("missing", 2)]
 
 
