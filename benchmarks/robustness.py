@@ -183,7 +183,9 @@ def main() -> None:
         (
             "false alarms (still + hand-held)",
             f"occluded {occ_alarms}, geometry {geo_alarms} in {hours * 60:.0f} min "
-            f"({(occ_alarms + geo_alarms) / hours:.1f}/h)",
+            # with no event seen, the 95 % upper bound of a Poisson rate is 3 / T
+            f"({(occ_alarms + geo_alarms) / hours:.1f}/h observed, "
+            f"< {(occ_alarms + geo_alarms + 3) / hours:.0f}/h at 95 %)",
         )
     )
 
