@@ -224,7 +224,7 @@ def main() -> int:
         print("\n| arrays | p99 µs | loss | sender rate | holds |")
         print("|---:|---:|---:|---:|---|")
         best = 0
-        sweep = (16, 32, 64) if args.quick else (16, 32, 48, 64, 96, 128, 192)
+        sweep = (1, 4, 16) if args.quick else (1, 2, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128)
         for n_arrays in sweep:
             run = drive(service, n_arrays, 200.0, min(args.duration, 3.0), low)
             holds = run.loss == 0 and run.percentile(0.99) < 5e-3 and run.send_rate_ratio > 0.97
