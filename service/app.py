@@ -18,9 +18,10 @@ from dataclasses import dataclass, field
 import msgspec
 
 from . import __version__
+from .acceptance import FrameRejectedError
 from .assembly import build_tracker
 from .config import LoadedConfig
-from .pipeline import ArrayPipeline, FrameOutcome, FrameRejectedError
+from .pipeline import ArrayPipeline, FrameOutcome
 from .ratelimit import RateLimitedLog
 from .telemetry import Metrics
 from .transport import Bus

@@ -1,4 +1,4 @@
-"""One (tracker, array) stream: acceptance rules, the tracker, and alert state.
+"""One (tracker, array) stream: sequence rules, the tracker, and alert state.
 
 ``ArrayPipeline.on_frame(frame, arrival_ns)`` decides whether a RawFrame is accepted,
 steps the array's numeric tracker (``service/core``), and returns what happened: the
@@ -19,10 +19,18 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from .acceptance import (
+    MAX_CLOCK_LEAD_S,
+    MAX_FIDUCIALS,
+    MAX_FRAME_RATE_HZ,
+    MIN_PLAUSIBLE_GAP,
+    RESYNC_FRAMES,
+    FrameRejectedError,
+    check_frame,
+)
 from .config import ServiceConfig
 from .core.tracker import ArrayTracker, FiducialStatus, TrackResult
 from .wire import (
-    PROTOCOL_VERSION,
     Alert,
     AlertKind,
     ArrayState,
@@ -35,21 +43,6 @@ from .wire import (
     Status,
 )
 
-#: Coordinates beyond this are not a tracker's measurement (mm, any axis).
-MAX_ABS_COORD_MM = 10_000.0
-#: More fiducials than this in a frame, or in one stream, is not a surgical array.
-MAX_FIDUCIALS = 64
-#: A frame whose capture time runs this much further ahead than its arrival did is a
-#: broken clock, not a pause: accepting it would make every later frame "in the past".
-MAX_CLOCK_LEAD_S = 60.0
-#: The fastest frame rate a seq gap is believed for (frames per second), and a floor.
-MAX_FRAME_RATE_HZ = 1000.0
-MIN_PLAUSIBLE_GAP = 10_000
-#: Consecutive frames, each following the one before, that the sequence rules reject
-#: before the service believes them over its memory (a clock stepped back, a seq that
-#: jumped): the stream is then taken as restarted. 0.1 s at 200 fps.
-RESYNC_FRAMES = 20
-_NOT_SEEN = (math.nan, math.nan, math.nan)
 STATUS_NAMES: tuple[Status, ...] = (
     "init", "tracking", "coasting", "rejected", "reconstructed", "lost",
 )  # fmt: skip
@@ -66,15 +59,6 @@ SEVERITY: dict[AlertKind, Severity] = {
 TrackerFactory = Callable[[list[int]], ArrayTracker]
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-
-
-class FrameRejectedError(Exception):
-    """A frame that fails a check; ``reason`` is a kf_frames_rejected_total label."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(detail)
-        self.reason = reason
-        self.detail = detail
 
 
 @dataclass
@@ -99,40 +83,6 @@ class _FiducialTrack:
     missing: bool = False
     lost: bool = False
     occluded: bool = False
-
-
-def check_frame(frame: RawFrame) -> tuple[list[int], FloatArray, BoolArray]:
-    """Reject frames that are well-formed but impossible; else their measurements.
-
-    Returns:
-        The fiducial ids in frame order, their positions (M, 3) mm with NaN rows for
-        fiducials not seen, and which rows were seen (M,).
-
-    Raises:
-        FrameRejectedError: ``malformed`` (version) or ``invalid`` (values).
-    """
-    if frame.v != PROTOCOL_VERSION:
-        raise FrameRejectedError("malformed", f"unsupported payload version v={frame.v}")
-    if frame.seq < 0:
-        raise FrameRejectedError("invalid", f"negative seq {frame.seq}")
-    if not frame.fiducials:
-        raise FrameRejectedError("invalid", "no fiducials")
-    if len(frame.fiducials) > MAX_FIDUCIALS:
-        raise FrameRejectedError("invalid", f"{len(frame.fiducials)} fiducials (> {MAX_FIDUCIALS})")
-    ids = [f.id for f in frame.fiducials]
-    if len(set(ids)) != len(ids):
-        raise FrameRejectedError("invalid", f"duplicate fiducial ids in {ids}")
-    # One conversion for the whole frame; unseen rows become NaN rows.
-    z_mm = np.array([_NOT_SEEN if f.xyz is None else f.xyz for f in frame.fiducials])
-    seen = np.array([f.xyz is not None for f in frame.fiducials])
-    # "not <=" rather than ">": NaN and ±inf fail it, as they must
-    out_of_range = ~(np.abs(z_mm) <= MAX_ABS_COORD_MM) & seen[:, None]
-    if out_of_range.any():
-        bad = [i for i, row in zip(ids, out_of_range.any(axis=1), strict=True) if row]
-        raise FrameRejectedError(
-            "invalid", f"fiducials {bad}: coordinate non-finite or beyond ±10 m"
-        )
-    return ids, z_mm, seen
 
 
 class ArrayPipeline:

@@ -209,7 +209,7 @@ def test_an_implausible_seq_jump_is_invalid() -> None:
 
 
 def test_a_clock_stepped_back_is_believed_after_resync_frames() -> None:
-    from kf_service.pipeline import RESYNC_FRAMES
+    from kf_service.acceptance import RESYNC_FRAMES
 
     pipeline = make_pipeline()
     feed(pipeline, [frame(k) for k in range(10)])
@@ -225,7 +225,7 @@ def test_a_clock_stepped_back_is_believed_after_resync_frames() -> None:
 
 
 def test_too_many_fiducials_are_invalid() -> None:
-    from kf_service.pipeline import MAX_FIDUCIALS
+    from kf_service.acceptance import MAX_FIDUCIALS
 
     pipeline = make_pipeline()
     many = {i: (float(i), 0.0, 1000.0) for i in range(MAX_FIDUCIALS + 1)}
