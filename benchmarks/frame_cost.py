@@ -18,18 +18,12 @@ from collections.abc import Callable
 
 import msgspec
 import numpy as np
+from relay import relayed  # benchmarks/, beside this script
 
 from kf_service.assembly import build_tracker
 from kf_service.config import ArrayConfig, ServiceConfig
 from kf_service.pipeline import ArrayPipeline
-from kf_service.wire import (
-    RAW_DECODER,
-    FilteredFiducial,
-    FilteredFrame,
-    RawFiducial,
-    RawFrame,
-    encode,
-)
+from kf_service.wire import RAW_DECODER, RawFiducial, RawFrame, encode
 
 FIDUCIALS_MM = np.array(
     [
@@ -57,17 +51,7 @@ def payloads(seed: int = 0) -> list[bytes]:
 
 
 def relay_work(payload: bytes) -> bytes:
-    frame = RAW_DECODER.decode(payload)
-    out = FilteredFrame(
-        seq=frame.seq,
-        t_ns=frame.t_ns,
-        t_pub_ns=time.time_ns(),
-        fiducials=[
-            FilteredFiducial(f.id, f.xyz, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), "tracking")
-            for f in frame.fiducials
-        ],
-    )
-    return encode(out)
+    return encode(relayed(RAW_DECODER.decode(payload)))
 
 
 def service_work(with_geometry: bool) -> Callable[[bytes], bytes]:

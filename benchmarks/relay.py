@@ -22,10 +22,24 @@ from kf_service.wire import (
     RAW_DECODER,
     FilteredFiducial,
     FilteredFrame,
+    RawFrame,
     encode,
     parse_stream_key,
     stream_key,
 )
+
+
+def relayed(frame: RawFrame) -> FilteredFrame:
+    """The FilteredFrame-shaped copy the relay sends: positions copied, no filtering."""
+    return FilteredFrame(
+        seq=frame.seq,
+        t_ns=frame.t_ns,
+        t_pub_ns=time.time_ns(),
+        fiducials=[
+            FilteredFiducial(f.id, f.xyz, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), "tracking")
+            for f in frame.fiducials
+        ],
+    )
 
 
 def main() -> int:
@@ -43,16 +57,7 @@ def main() -> int:
 
         def on_raw(key: str, payload: bytes) -> None:
             tracker, array = parse_stream_key("kf", "raw", key)
-            frame = RAW_DECODER.decode(payload)
-            out = FilteredFrame(
-                seq=frame.seq,
-                t_ns=frame.t_ns,
-                t_pub_ns=time.time_ns(),
-                fiducials=[
-                    FilteredFiducial(f.id, f.xyz, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), "tracking")
-                    for f in frame.fiducials
-                ],
-            )
+            out = relayed(RAW_DECODER.decode(payload))
             target = stream_key("kf", "filtered", tracker, array)
             put = publishers.get(target)
             if put is None:

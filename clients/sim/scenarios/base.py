@@ -43,3 +43,15 @@ class Scenario:
     def n_frames(self) -> int:
         """Frames in the scenario, sent or not."""
         return int(self.truth_mm.shape[0])
+
+
+def measured(
+    truth_mm: FloatArray, rng: np.random.Generator, noise_std_mm: tuple[float, float, float]
+) -> FloatArray:
+    """``truth_mm`` plus Gaussian noise of ``noise_std_mm`` per axis (mm), from ``rng``.
+
+    One draw of ``truth_mm.shape`` normals, so a scenario that draws its trajectory
+    first and then calls this gives the same bits for the same seed.
+    """
+    noise: FloatArray = rng.normal(size=truth_mm.shape) * np.asarray(noise_std_mm, dtype=float)
+    return truth_mm + noise

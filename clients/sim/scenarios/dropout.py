@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import PAPER_NOISE_STD_MM, Scenario
+from .base import PAPER_NOISE_STD_MM, Scenario, measured
 from .paper import BURN_IN_FRAMES, PAPER_FIDUCIALS_MM, paper_truth
 
 SHORT_SPELL_FRAMES = (1, 5)
@@ -70,7 +70,7 @@ def generate(
     n_frames = max(1, round(duration_s * rate_hz))
     truth = paper_truth(n_frames, rate_hz)
     rng = np.random.default_rng(seed)
-    raw = truth + rng.normal(size=truth.shape) * np.asarray(noise_std_mm, dtype=float)
+    raw = measured(truth, rng, noise_std_mm)
     ids = np.arange(1, 5)
 
     planned = _event_lengths(rng, duration_s, rate_hz)

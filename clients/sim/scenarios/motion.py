@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import PAPER_NOISE_STD_MM, FloatArray, Scenario
+from .base import PAPER_NOISE_STD_MM, FloatArray, Scenario, measured
 from .paper import PAPER_FIDUCIALS_MM
 
 MAX_SPEED_MM_S = 100.0
@@ -124,7 +124,7 @@ def generate(
     rotations, offsets = hand_held_poses(rng, n_frames, rate_hz, r_max)
     # p = R g + centre + offset, for every frame and fiducial
     truth = np.einsum("tij,nj->tni", rotations, geometry) + (centre + offsets)[:, None, :]
-    raw = truth + rng.normal(size=truth.shape) * np.asarray(noise_std_mm, dtype=float)
+    raw = measured(truth, rng, noise_std_mm)
     return Scenario(
         name="motion",
         rate_hz=rate_hz,

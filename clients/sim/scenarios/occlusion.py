@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import PAPER_NOISE_STD_MM, FloatArray, Scenario
+from .base import PAPER_NOISE_STD_MM, FloatArray, Scenario, measured
 from .motion import hand_held_poses
 from .paper import PAPER_FIDUCIALS_MM
 
@@ -76,7 +76,7 @@ def generate(
     step_dir = _unit(rng) if direction is None else np.asarray(direction, float)
     step_dir = step_dir / np.linalg.norm(step_dir)
     spikes = np.stack([_unit(rng), _unit(rng)]) * spike_mm
-    raw = truth + rng.normal(size=truth.shape) * np.asarray(noise_std_mm, dtype=float)
+    raw = measured(truth, rng, noise_std_mm)
 
     first = min(n_frames, round(start_s * rate_hz))
     end = min(n_frames, first + round(cover_s * rate_hz))

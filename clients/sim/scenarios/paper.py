@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import PAPER_NOISE_STD_MM, Scenario
+from .base import PAPER_NOISE_STD_MM, Scenario, measured
 
 #: Initial fiducial positions, mm (the paper's fiducials 1 to 4).
 PAPER_FIDUCIALS_MM = np.array(
@@ -59,7 +59,7 @@ def generate(
     """The paper's dataset with noise drawn from ``numpy.random.default_rng(seed)``."""
     truth = paper_truth(n_frames, rate_hz)
     rng = np.random.default_rng(seed)
-    raw = truth + rng.normal(size=truth.shape) * np.asarray(noise_std_mm)
+    raw = measured(truth, rng, noise_std_mm)
     return Scenario(
         name="paper",
         rate_hz=rate_hz,

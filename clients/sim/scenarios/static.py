@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import PAPER_NOISE_STD_MM, Scenario
+from .base import PAPER_NOISE_STD_MM, Scenario, measured
 from .paper import PAPER_FIDUCIALS_MM
 
 
@@ -30,7 +30,7 @@ def generate(
     n_frames = max(1, round(duration_s * rate_hz))
     truth = np.broadcast_to(PAPER_FIDUCIALS_MM, (n_frames, *PAPER_FIDUCIALS_MM.shape)).copy()
     rng = np.random.default_rng(seed)
-    raw = truth + rng.normal(size=truth.shape) * np.asarray(noise_std_mm, dtype=float)
+    raw = measured(truth, rng, noise_std_mm)
     return Scenario(
         name="static",
         rate_hz=rate_hz,
