@@ -140,13 +140,6 @@ class FilterBank:
         self._compact_groups()
         self._after_regroup()
 
-    def set_noise(self, noise: ProcessNoise) -> None:
-        """Use ``noise`` from the next step on (an adaptive model retunes Q this way)."""
-        if noise != self.noise:
-            self.noise = noise
-            self._dt_cached = math.nan  # recompute Q, and leave the frozen steady gain
-            self._blocks.clear()
-
     @property
     def x(self) -> FloatArray:
         """The filter states, shape (N, 3, 3): fiducial × axis × ``[p, v, a]`` (a view)."""

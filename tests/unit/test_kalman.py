@@ -411,27 +411,6 @@ def test_bad_shape_or_dt_is_rejected(steady: bool) -> None:
         FilterBank(-1, PaperNoise(1e-6), R_MM2)
 
 
-def test_set_noise_takes_effect_on_the_next_step() -> None:
-    bank, rng = converged_bank(2)
-    textbook = []
-    for i in range(2):
-        tb = TextbookFilter(bank.noise, R_MM2, P0_DIAG)
-        tb.x, tb.P = bank.x[i].reshape(9).copy(), covariance_9(bank, i)
-        textbook.append(tb)
-    new_noise = WhiteJerkNoise(2e5)
-    bank.set_noise(new_noise)
-    for tb in textbook:
-        tb.noise = new_noise
-    for _ in range(5):
-        z = rng.normal(size=(2, 3))
-        bank.step(z, 0.005)
-        for i, tb in enumerate(textbook):
-            tb.step(z[i], 0.005)
-            assert tb.x is not None and tb.P is not None
-            assert relative_error(covariance_9(bank, i), tb.P, 0.0) <= TOLERANCE
-            assert state_error(bank.x[i], tb.x) <= TOLERANCE
-
-
 def test_empty_bank_steps() -> None:
     result = FilterBank(0, PaperNoise(1e-6), R_MM2).step(np.zeros((0, 3)), 0.005)
     assert result.position_mm.shape == (0, 3) and result.nis.shape == (0,)
