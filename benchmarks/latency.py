@@ -233,8 +233,9 @@ def main() -> int:
             if not holds:
                 break
             best = n_arrays
-        print(f"\nsustained: {best} arrays × 200 fps ({best * 200} frames/s) with no loss, "
-              "p99 < 5 ms")
+        print(
+            f"\nsustained: {best} arrays × 200 fps ({best * 200} frames/s) with no loss, p99 < 5 ms"
+        )
     finally:
         service.stop()
         relay.stop()
