@@ -183,9 +183,12 @@ def main() -> None:
         (
             "false alarms (still + hand-held)",
             f"occluded {occ_alarms}, geometry {geo_alarms} in {hours * 60:.0f} min "
-            # with no event seen, the 95 % upper bound of a Poisson rate is 3 / T
-            f"({(occ_alarms + geo_alarms) / hours:.1f}/h observed, "
-            f"< {(occ_alarms + geo_alarms + 3) / hours:.0f}/h at 95 %)",
+            + (
+                # with no event in T hours, the 95 % upper bound of a Poisson rate is 3 / T
+                f"(0.0/h observed, < {3 / hours:.0f}/h at 95 %)"
+                if occ_alarms + geo_alarms == 0
+                else f"({(occ_alarms + geo_alarms) / hours:.1f}/h observed)"
+            ),
         )
     )
 
