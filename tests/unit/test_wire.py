@@ -1,0 +1,55 @@
+"""Key expressions and codecs of the contract."""
+
+from __future__ import annotations
+
+import msgspec
+import pytest
+
+from kf_service.wire import (
+    RAW_DECODER,
+    KeyExpressionError,
+    alert_key,
+    parse_stream_key,
+    stream_key,
+)
+
+
+def test_stream_keys_round_trip() -> None:
+    key = stream_key("kf", "raw", "cam0", "femur")
+    assert key == "kf/raw/cam0/femur"
+    assert parse_stream_key("kf", "raw", key) == ("cam0", "femur")
+    assert parse_stream_key("site/or3", "raw", "site/or3/raw/c/a") == ("c", "a")
+
+
+@pytest.mark.parametrize("key", ["kf/raw/cam0", "kf/raw/a/b/c", "kf/raw//b", "kf/filtered/a/b"])
+def test_keys_of_another_shape_are_refused(key: str) -> None:
+    with pytest.raises(KeyExpressionError):
+        parse_stream_key("kf", "raw", key)
+
+
+def test_alert_keys() -> None:
+    assert alert_key("kf", "c", "a", None) == "kf/alerts/c/a"
+    assert alert_key("kf", "c", "a", 3) == "kf/alerts/c/a/3"
+
+
+def test_unknown_fields_are_ignored_and_v_defaults_to_1() -> None:
+    frame = RAW_DECODER.decode(
+        b'{"seq": 1, "t_ns": 2, "fiducials": [{"id": 1, "xyz": [1, 2, 3], "extra": 0}],'
+        b' "from_the_future": true}'
+    )
+    assert frame.v == 1 and frame.fiducials[0].xyz == (1.0, 2.0, 3.0)
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"[]",
+        b'{"seq": 1}',
+        b'{"seq": 1, "t_ns": 2, "fiducials": [{"id": 1, "xyz": [1, 2]}]}',
+        b'{"seq": 1.5, "t_ns": 2, "fiducials": []}',
+        b'{"seq": 1, "t_ns": 2, "fiducials": [{"id": true}]}',
+    ],
+)
+def test_wrong_shapes_do_not_decode(payload: bytes) -> None:
+    with pytest.raises(msgspec.DecodeError):
+        RAW_DECODER.decode(payload)
