@@ -61,12 +61,19 @@ def trimmed_mean_nis(nis: FloatArray) -> float:
     Dropping the largest keeps one shifted or spiking fiducial from looking like motion.
     Returns NaN when no fiducial was updated.
     """
-    finite = nis[np.isfinite(nis)]
-    if finite.shape[0] == 0:
+    # Plain floats: at N = 4 one ``tolist`` beats the four numpy reductions it replaces.
+    # The sum runs left to right from 0.0, as numpy's does for fewer than 8 values, so
+    # the result is the same to the bit.
+    finite: list[float] = [value for value in nis.tolist() if math.isfinite(value)]
+    count = len(finite)
+    if count == 0:
         return float("nan")
-    if finite.shape[0] >= 3:
-        return float((finite.sum() - finite.max()) / (finite.shape[0] - 1))
-    return float(finite.mean())
+    total = 0.0
+    for value in finite:
+        total += value
+    if count >= 3:
+        return (total - max(finite)) / (count - 1)
+    return total / count
 
 
 class Prior(NamedTuple):
@@ -83,9 +90,50 @@ class Prior(NamedTuple):
 
 def predict(bank: FilterBank, dt_s: float) -> Prior:
     """What ``bank`` expects to measure after ``dt_s`` seconds (no state is changed)."""
-    h = np.array([1.0, dt_s, 0.5 * dt_s * dt_s])  # H·A, the first row of A
+    h = _first_row_of_a(dt_s)
     # p⁻ = H A x
-    position = bank.x @ h
+    return Prior(bank.x @ h, _innovation_var(bank, dt_s, h))
+
+
+class Predictor:
+    """``predict`` for one tracker's gate, with what does not change between frames kept.
+
+    The innovation variance depends only on the bank's covariance groups and ``dt``: once
+    the gain has frozen the bank stops replacing ``pg``, so the variance is computed once
+    and reused until ``pg`` (always replaced, never written in place), the row-to-group
+    map or ``dt`` changes. The returned variance is read-only and shared between frames.
+    """
+
+    def __init__(self) -> None:
+        self._dt = math.nan
+        self._h = _first_row_of_a(0.0)
+        self._bank: FilterBank | None = None
+        self._pg: FloatArray | None = None
+        self._group: list[int] = []
+        self._var = np.empty((0, 3))
+
+    def __call__(self, bank: FilterBank, dt_s: float) -> Prior:
+        """The same as ``predict(bank, dt_s)``, bit for bit."""
+        if dt_s != self._dt:
+            self._h = _first_row_of_a(dt_s)
+            self._dt = dt_s
+            self._pg = None
+        group = bank.group.tolist()
+        # Holding ``pg`` keeps its identity from being reused by a later array.
+        if bank is not self._bank or bank.pg is not self._pg or group != self._group:
+            var = _innovation_var(bank, dt_s, self._h)
+            var.flags.writeable = False
+            self._bank, self._pg, self._group, self._var = bank, bank.pg, group, var
+        return Prior(bank.x @ self._h, self._var)
+
+
+def _first_row_of_a(dt_s: float) -> FloatArray:
+    """``H·A`` over ``dt_s``: the first row of the transition block, (3,)."""
+    return np.array([1.0, dt_s, 0.5 * dt_s * dt_s])
+
+
+def _innovation_var(bank: FilterBank, dt_s: float, h: FloatArray) -> FloatArray:
+    """``S = H A P Aᵀ Hᵀ + Q₀₀ + R`` per fiducial and axis, (N, 3); NaN where not live."""
     var = np.full((bank.n, 3), np.nan)
     live = bank.initialised
     if live.any():
@@ -93,7 +141,7 @@ def predict(bank: FilterBank, dt_s: float) -> Prior:
         # S = H A P Aᵀ Hᵀ + H Q Hᵀ + R, per group and axis
         s_group = (bank.pg @ h) @ h + (q00 + bank.r_mm2)
         var[live] = s_group[bank.group[live]]
-    return Prior(position, var)
+    return var
 
 
 def _median_speed(result: StepResult) -> float:
@@ -196,8 +244,8 @@ class MotionAdaptiveFilter:
             return moving
         still = self.still.step(z_mm, dt_s)
         frame_stat = trimmed_mean_nis(still.nis)
-        if np.isfinite(frame_stat):
-            if np.isfinite(self.motion_stat):
+        if math.isfinite(frame_stat):
+            if math.isfinite(self.motion_stat):
                 self.motion_stat += s.smoothing * (frame_stat - self.motion_stat)
             else:
                 self.motion_stat = frame_stat

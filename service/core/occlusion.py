@@ -24,6 +24,7 @@ them. All statistics are dimensionless (normalised by the noise variance).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,10 +55,21 @@ def nis_gate(
     Only a minority may be rejected: if more than ``(n_seen − 1) // 2`` fiducials exceed
     the gate together, the array itself moved unexpectedly and every measurement is kept.
     """
-    over = np.isfinite(nis) & (nis > gate) & (over_run < max_consecutive)
-    n_seen = int(np.isfinite(nis).sum())
-    if int(over.sum()) > max(1, (n_seen - 1) // 2):
-        return np.zeros_like(over)
+    rows = gate_rows(nis.tolist(), gate, over_run.tolist(), max_consecutive)
+    return np.array(rows, dtype=np.bool_).reshape(nis.shape)
+
+
+def gate_rows(
+    nis: list[float], gate: float, over_run: list[int], max_consecutive: int
+) -> list[bool]:
+    """``nis_gate`` on plain lists (what the tracker calls: at N = 4 it is cheaper)."""
+    over = [
+        gate < value < math.inf and run < max_consecutive
+        for value, run in zip(nis, over_run, strict=True)
+    ]
+    n_seen = sum(1 for value in nis if math.isfinite(value))
+    if sum(over) > max(1, (n_seen - 1) // 2):
+        return [False] * len(over)
     return over
 
 

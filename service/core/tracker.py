@@ -18,16 +18,17 @@ See ``docs/robustness.md`` for the statistics, thresholds and measured behaviour
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .adaptive import MotionAdaptiveFilter, SwitchSettings, predict
+from .adaptive import MotionAdaptiveFilter, Predictor, SwitchSettings
 from .array_judge import ArrayJudge, FrameInputs, GeometrySettings, PoseEstimate
 from .kalman import FilterBank
 from .noise import ProcessNoise
-from .occlusion import nis_gate
+from .occlusion import gate_rows
 from .status import COASTING, INIT, LOST, REJECTED, TRACKING, FiducialStatus
 
 __all__ = [
@@ -127,14 +128,17 @@ class ArrayTracker:
         else:
             self.bank = FilterBank(n, noise, r_mm2, p0_diag)
         self.gate = gate
-        self._over_run = np.zeros(n, dtype=np.int64)
+        self._prior = Predictor()
+        # Per-fiducial counters as plain lists: at N = 4, list arithmetic costs less than
+        # the numpy calls it replaces, and they are read back one row at a time.
+        self._over_run = [0] * n
         # Frames since each filter (re)started. A young filter (v = 0 after a restart)
         # lags a moving array: it is not gated, and with geometry it is reconstructed
         # rather than trusted until it has run ``clear_window`` frames.
-        self._age = np.zeros(n, dtype=np.int64)
+        self._age = [0] * n
         # Consecutive frames without a measurement used: a coasting filter drifts, so
         # after ``COAST_TRUST_FRAMES`` it leaves the pose fit and is reconstructed.
-        self._unseen = np.zeros(n, dtype=np.int64)
+        self._unseen = [0] * n
         self.geometry = geometry
         self.judge = ArrayJudge(n, geometry, self.r_mm2) if geometry is not None else None
 
@@ -147,43 +151,61 @@ class ArrayTracker:
             self.adaptive.reset(rows)
         else:
             self.bank.reset(rows)
-        self._over_run[rows] = 0
-        self._age[rows] = 0
+        for row in np.flatnonzero(rows).tolist():
+            self._over_run[row] = 0
+            self._age[row] = 0
         if self.judge is not None:
             self.judge.drop(rows)
 
     def step(self, z_mm: FloatArray, dt_s: float) -> TrackResult:
         """Track one frame: ``z_mm`` (N, 3) mm with NaN rows for unseen fiducials."""
         measured_mm = z_mm
-        rejected = np.zeros(self.n, dtype=bool)
+        n = self.n
+        rejected = [False] * n
         if self.gate is not None:
-            prior = predict(self._output_bank(), dt_s)
+            gate = self.gate
+            prior = self._prior(self._output_bank(), dt_s)
             y = z_mm - prior.position_mm
-            nis_pred = (y * y / prior.var_mm2).sum(axis=1)
-            rejected = nis_gate(
-                nis_pred, self.gate.nis_gate, self._over_run, self.gate.max_consecutive
-            )
-            rejected &= self._age >= self.gate.young_frames
-            over = np.isfinite(nis_pred) & (nis_pred > self.gate.nis_gate)
-            self._over_run = np.where(over, self._over_run + 1, 0)
-            if rejected.any():
+            nis_pred: list[float] = (y * y / prior.var_mm2).sum(axis=1).tolist()
+            rejected = gate_rows(nis_pred, gate.nis_gate, self._over_run, gate.max_consecutive)
+            young, age = gate.young_frames, self._age
+            rejected = [hit and age[i] >= young for i, hit in enumerate(rejected)]
+            level = gate.nis_gate
+            self._over_run = [
+                run + 1 if level < value < math.inf else 0
+                for value, run in zip(nis_pred, self._over_run, strict=True)
+            ]
+            if any(rejected):
                 z_mm = z_mm.copy()
-                z_mm[rejected] = np.nan
+                z_mm[np.array(rejected)] = np.nan
         if self.adaptive is not None:
             result = self.adaptive.step(z_mm, dt_s)
             live = self.adaptive.output_bank.initialised
         else:
             result = self.bank.step(z_mm, dt_s)
             live = self.bank.initialised
-        status = np.where(result.updated, TRACKING, COASTING).astype(np.int8)
-        status[result.initialised] = INIT
-        status[rejected & live] = REJECTED
-        status[~live] = LOST
+        live_rows: list[bool] = live.tolist()
+        updated: list[bool] = result.updated.tolist()
+        started: list[bool] = result.initialised.tolist()
+        # The precedence of the codes: lost, then rejected, then init, then updated.
+        status = np.array(
+            [
+                LOST
+                if not live_rows[i]
+                else REJECTED
+                if rejected[i]
+                else INIT
+                if started[i]
+                else TRACKING
+                if updated[i]
+                else COASTING
+                for i in range(n)
+            ],
+            dtype=np.int8,
+        )
         moving = self.adaptive is not None and self.adaptive.moving
-        self._age += 1
-        self._age[~live] = 0
-        self._unseen += 1
-        self._unseen[result.updated] = 0
+        self._age = [a + 1 if alive else 0 for a, alive in zip(self._age, live_rows, strict=True)]
+        self._unseen = [0 if used else u + 1 for u, used in zip(self._unseen, updated, strict=True)]
         if self.judge is None:
             return TrackResult(
                 position_mm=result.position_mm,
@@ -203,8 +225,8 @@ class ArrayTracker:
                 live,
                 moving,
                 still_run,
-                self._age,
-                self._unseen,
+                np.array(self._age, dtype=np.int64),
+                np.array(self._unseen, dtype=np.int64),
                 measured_mm,
             )
         )
