@@ -12,6 +12,7 @@ untrusted fiducial (covered, missing, restarted) is reconstructed from it. See
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -262,11 +263,12 @@ class ArrayJudge:
         self._detect.push(residual)
         self._steps.push(z_mm, result.position_mm, result.velocity_mm_s, result.std_mm)
 
-    def _jumps(self, dt_s: float) -> FloatArray:
-        """The step test's statistic per fiducial, 0 where it has none."""
-        stat = self._steps.statistic(dt_s)
-        jumps: FloatArray = np.where(np.isfinite(stat), stat, 0.0)
-        return jumps
+    def _jumps(self, dt_s: float) -> list[float]:
+        """The step test's statistic per fiducial, 0 where it has none (or it is infinite)."""
+        # A list: the callers pick maxima among four values, cheaper in plain Python.
+        return [
+            value if math.isfinite(value) else 0.0 for value in self._steps.statistic(dt_s).tolist()
+        ]
 
     def _deletion_levels(self) -> FloatArray | None:
         """The deletion statistic of every fiducial over the window (χ², 3 dof), or None."""
@@ -290,31 +292,35 @@ class ArrayJudge:
         motion onsets also move innovations, and unless every other fiducial is quiet.
         """
         moving, dt_s = frame.moving, frame.dt_s
-        jump: FloatArray | None = None  # the step test, computed only when it is needed
+        jump: list[float] | None = None  # the step test, computed only when it is needed
         best: int | None = None
         best_level = 0.0
         by_geometry = False
+        # Plain floats from here: ``max`` and ``index`` give numpy's first-maximum argmax,
+        # and the levels are finite (window means over at least half a window).
         if geo_levels is not None:
-            best = int(np.argmax(geo_levels))
-            ties = np.flatnonzero(geo_levels >= self.settings.tie_ratio * geo_levels[best])
-            if ties.size > 1 and not moving:
+            levels: list[float] = geo_levels.tolist()
+            best = _first_max(levels)
+            floor = self.settings.tie_ratio * levels[best]
+            ties = [row for row, level in enumerate(levels) if level >= floor]
+            if len(ties) > 1 and not moving:
                 # Geometry cannot tell these apart; the step test may, if it is clear.
                 jump = self._jumps(dt_s)
-                loud = ties[np.argmax(jump[ties])]
+                loud = ties[_first_max([jump[row] for row in ties])]
                 if jump[loud] > self.settings.latch.off_level:
-                    best = int(loud)
-            best_level = float(geo_levels[best])
+                    best = loud
+            best_level = levels[best]
             by_geometry = True
         # The step test trusts the filter's past state: not while moving, nor in the
         # first frames after the still model took over again (a restarted bank).
         calm = not moving and frame.still_run >= 2 * self._steps.window
         if calm:
             jump = self._jumps(dt_s) if jump is None else jump
-            loudest = int(np.argmax(jump))
-            others = np.delete(jump, loudest)
-            quiet = others.max(initial=0.0) < self.settings.latch.off_level
+            loudest = _first_max(jump)
+            others = max([0.0, *jump[:loudest], *jump[loudest + 1 :]])
+            quiet = others < self.settings.latch.off_level
             if quiet and jump[loudest] > best_level:
-                best, best_level, by_geometry = loudest, float(jump[loudest]), False
+                best, best_level, by_geometry = loudest, jump[loudest], False
         return best, best_level, by_geometry
 
     def _geometry_alarm(self, settings: GeometrySettings, fit: RigidFit | None) -> bool:
@@ -326,3 +332,8 @@ class ArrayJudge:
                 self._alarm = over
                 self._fre_run = 0
         return self._alarm
+
+
+def _first_max(values: list[float]) -> int:
+    """Index of the first largest of finite ``values`` (``np.argmax`` on plain floats)."""
+    return values.index(max(values))
