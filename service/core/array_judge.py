@@ -168,13 +168,14 @@ class ArrayJudge:
                 self._clear.clear(np.ones(self.n, dtype=bool))
                 self._raised_by_geometry = by_geometry
         latched = self._latch.latched.copy()
+        any_latched = bool(latched.any())
         trusted = live & ~latched & (frame.age > settings.clear_window)
         trusted &= frame.unseen <= COAST_TRUST_FRAMES
         fit = self._fitter.fit(result.position_mm, trusted)
         untrusted = ~trusted | ~seen
         shift = np.full(self.n, np.nan)
         restart = np.zeros(self.n, dtype=bool)
-        if fit is not None and latched.any():
+        if fit is not None and any_latched:
             row = int(np.flatnonzero(latched)[0])
             # A shift the deletion test raised is cleared by the same test (it needs no
             # extrapolation from the others, which is poor for a fiducial far from a thin
@@ -211,13 +212,17 @@ class ArrayJudge:
                 std[rebuild] = np.hypot(result.std_mm[trusted].max(axis=0), fit.fre_mm)
                 status = status.copy()
                 status[rebuild] = RECONSTRUCTED
+        occluded, occlusion_shift = latched, shift  # all False, all NaN
+        if any_latched:  # only then can the clearing test have changed the latch
+            occluded = self._latch.latched.copy()
+            occlusion_shift = np.where(occluded, shift, np.nan)
         return Judgement(
             position_mm=position,
             velocity_mm_s=velocity,
             std_mm=std,
             status=status,
-            occluded=self._latch.latched.copy(),
-            occlusion_shift_mm=np.where(self._latch.latched, shift, np.nan),
+            occluded=occluded,
+            occlusion_shift_mm=occlusion_shift,
             pose=pose,
             geometry_alarm=self._geometry_alarm(settings, fit),
             restart=restart,
@@ -254,13 +259,13 @@ class ArrayJudge:
 
     def _push_detection(self, z_mm: FloatArray, result: StepResult, seen: BoolArray) -> None:
         """Feed this frame's raw-fit residuals and measurements into the test windows."""
-        residual = np.full((self.n, 3), np.nan)
+        residual: FloatArray | None = None
         if self._deletion is not None and seen.all():
             fit = self._fitter.fit(z_mm, self._all_rows)
             if fit is not None:
                 # Whitened per tracker axis, then into the array frame (row vectors: r·R).
                 residual = (fit.residual_mm / self._sigma) @ fit.rotation
-        self._detect.push(residual)
+        self._detect.push(np.full((self.n, 3), np.nan) if residual is None else residual)
         self._steps.push(z_mm, result.position_mm, result.velocity_mm_s, result.std_mm)
 
     def _jumps(self, dt_s: float) -> list[float]:

@@ -141,6 +141,7 @@ class StepTest:
     def __init__(self, n: int, window: int, r_mm2: FloatArray) -> None:
         self.window = window
         self._r = np.asarray(r_mm2, dtype=np.float64)
+        self._r_per_window = self._r / window  # R/W, the measurement part of the variance
         self._z = WindowMean(n, window)
         self._past = np.full((window + 1, n, 3, 3), np.nan)  # position, velocity, std
         self._k = 0
@@ -173,15 +174,17 @@ class StepTest:
         # The window's measurements were taken 1 … W frames after the reference, so the
         # prediction of their mean is p_ref + v_ref · dt · (W + 1) / 2.
         d = self._z.mean() - (ref[:, 0] + ref[:, 1] * (dt_s * (w + 1) / 2.0))
-        d[~full] = np.nan
+        if not full.all():
+            d[~full] = np.nan
         ok = np.isfinite(d).all(axis=1)
-        if int(ok.sum()) < 3:
+        m = int(ok.sum())
+        if m < 3:
             return np.full(d.shape[0], np.nan)
-        # Per-axis median over fiducials (sorting a few rows beats np.median's overhead).
-        ranked = np.sort(d[ok], axis=0)
-        m = ranked.shape[0]
+        # Per-axis median over fiducials (sorting a few rows beats np.median's overhead);
+        # with every row usable there is nothing to select (boolean indexing copies).
+        ranked = np.sort(d if m == d.shape[0] else d[ok], axis=0)
         common = ranked[m // 2] if m % 2 else 0.5 * (ranked[m // 2 - 1] + ranked[m // 2])
-        var = self._r / w + ref[:, 2] ** 2
+        var = self._r_per_window + ref[:, 2] ** 2
         stat: FloatArray = np.sum((d - common) ** 2 / var, axis=1)
         return stat
 
