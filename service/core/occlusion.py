@@ -115,8 +115,13 @@ class WindowMean:
 
     def mean(self) -> FloatArray:
         """The window mean per row, (N, 3); NaN for rows with no frame in the window."""
+        mean: FloatArray
+        if self._count.all():
+            # The usual case; entering ``np.errstate`` costs more than the division.
+            mean = self._sum / self._count[:, None]
+            return mean
         with np.errstate(invalid="ignore", divide="ignore"):
-            mean: FloatArray = self._sum / self._count[:, None]
+            mean = self._sum / self._count[:, None]
         return mean
 
 
