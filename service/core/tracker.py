@@ -7,7 +7,7 @@ holds no notion of seq, keys, clocks or alerts; the pipeline (``service/pipeline
 edge-detects those judgements into alerts and calls ``reset`` when it declares a
 fiducial lost. The order of one step:
 
-1. predict every filter and gate single-frame spikes (``occlusion.nis_gate``);
+1. predict every filter and gate single-frame spikes (``occlusion.gate_rows``);
 2. step the filter (one bank, or the still/moving pair of ``adaptive``);
 3. with geometry, ``array_judge.ArrayJudge``: the occlusion tests name a shifted
    fiducial, the pose is fitted to the trusted filtered positions and the others are
