@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from .base import PAPER_NOISE_STD_MM, Scenario, measured
-from .paper import BURN_IN_FRAMES, PAPER_FIDUCIALS_MM, paper_truth
+from .paper import BURN_IN_FRAMES, PAPER_GEOMETRY_MM, paper_truth
 
 SHORT_SPELL_FRAMES = (1, 5)
 LONG_SPELL_S = (0.5, 2.0)
@@ -103,7 +103,7 @@ def generate(
         name="dropout",
         rate_hz=rate_hz,
         fiducial_ids=ids,
-        geometry_mm=PAPER_FIDUCIALS_MM - PAPER_FIDUCIALS_MM.mean(axis=0),
+        geometry_mm=PAPER_GEOMETRY_MM,
         truth_mm=truth,
         raw_mm=raw,
         frame_sent=frame_sent,

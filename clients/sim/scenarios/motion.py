@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from .base import PAPER_NOISE_STD_MM, FloatArray, Scenario, measured
-from .paper import PAPER_FIDUCIALS_MM
+from .paper import PAPER_CENTRE_MM, PAPER_GEOMETRY_MM
 
 MAX_SPEED_MM_S = 100.0
 MAX_ACCEL_MM_S2 = 1000.0
@@ -101,6 +101,17 @@ def hand_held_poses(
     return rotations, offsets
 
 
+def hand_held_truth(rng: np.random.Generator, n_frames: int, rate_hz: float) -> FloatArray:
+    """The paper's array carried by hand: ``p = R·g + centre + offset``, (n_frames, 4, 3) mm."""
+    r_max = float(np.linalg.norm(PAPER_GEOMETRY_MM, axis=1).max())
+    rotations, offsets = hand_held_poses(rng, n_frames, rate_hz, r_max)
+    truth: FloatArray = (
+        np.einsum("tij,nj->tni", rotations, PAPER_GEOMETRY_MM)
+        + (PAPER_CENTRE_MM + offsets)[:, None, :]
+    )
+    return truth
+
+
 def generate(
     seed: int = 0,
     duration_s: float = 60.0,
@@ -117,19 +128,14 @@ def generate(
         noise_std_mm: measurement noise standard deviation per axis (x, y, z), mm.
     """
     n_frames = max(1, round(duration_s * rate_hz))
-    centre = PAPER_FIDUCIALS_MM.mean(axis=0)
-    geometry = PAPER_FIDUCIALS_MM - centre
-    r_max = float(np.linalg.norm(geometry, axis=1).max())
     rng = np.random.default_rng(seed)
-    rotations, offsets = hand_held_poses(rng, n_frames, rate_hz, r_max)
-    # p = R g + centre + offset, for every frame and fiducial
-    truth = np.einsum("tij,nj->tni", rotations, geometry) + (centre + offsets)[:, None, :]
+    truth = hand_held_truth(rng, n_frames, rate_hz)
     raw = measured(truth, rng, noise_std_mm)
     return Scenario(
         name="motion",
         rate_hz=rate_hz,
         fiducial_ids=np.arange(1, 5),
-        geometry_mm=geometry,
+        geometry_mm=PAPER_GEOMETRY_MM,
         truth_mm=truth,
         raw_mm=raw,
         frame_sent=np.ones(n_frames, dtype=bool),

@@ -17,8 +17,8 @@ from __future__ import annotations
 import numpy as np
 
 from .base import PAPER_NOISE_STD_MM, FloatArray, Scenario, measured
-from .motion import hand_held_poses
-from .paper import PAPER_FIDUCIALS_MM
+from .motion import hand_held_truth
+from .paper import PAPER_FIDUCIALS_MM, PAPER_GEOMETRY_MM
 
 
 def _unit(rng: np.random.Generator) -> FloatArray:
@@ -64,13 +64,9 @@ def generate(
     if fiducial not in ids:
         raise ValueError(f"fiducial must be one of {ids.tolist()}, got {fiducial}")
     row = int(fiducial) - 1
-    centre = PAPER_FIDUCIALS_MM.mean(axis=0)
-    geometry = PAPER_FIDUCIALS_MM - centre
     rng = np.random.default_rng(seed)
     if moving:
-        r_max = float(np.linalg.norm(geometry, axis=1).max())
-        rotations, offsets = hand_held_poses(rng, n_frames, rate_hz, r_max)
-        truth = np.einsum("tij,nj->tni", rotations, geometry) + (centre + offsets)[:, None, :]
+        truth = hand_held_truth(rng, n_frames, rate_hz)
     else:
         truth = np.broadcast_to(PAPER_FIDUCIALS_MM, (n_frames, 4, 3)).copy()
     step_dir = _unit(rng) if direction is None else np.asarray(direction, float)
@@ -95,7 +91,7 @@ def generate(
         name="occlusion",
         rate_hz=rate_hz,
         fiducial_ids=ids,
-        geometry_mm=geometry,
+        geometry_mm=PAPER_GEOMETRY_MM,
         truth_mm=truth,
         raw_mm=raw,
         frame_sent=np.ones(n_frames, dtype=bool),

@@ -23,6 +23,9 @@ PAPER_FIDUCIALS_MM = np.array(
         [70.0, -110.0, 1230.0],
     ]
 )
+#: Their centroid, and the array's own geometry: the fiducials about that centroid, mm.
+PAPER_CENTRE_MM = PAPER_FIDUCIALS_MM.mean(axis=0)
+PAPER_GEOMETRY_MM = PAPER_FIDUCIALS_MM - PAPER_CENTRE_MM
 OMEGA_RAD_S = np.array([0.001, 0.001, 0.001])
 ACCEL_MM_S2 = np.array([0.1, 0.1, 0.1])
 #: The paper excludes the first 0.5 s (100 frames at 200 fps) from its MSE.
@@ -64,7 +67,7 @@ def generate(
         name="paper",
         rate_hz=rate_hz,
         fiducial_ids=np.arange(1, 5),
-        geometry_mm=PAPER_FIDUCIALS_MM - PAPER_FIDUCIALS_MM.mean(axis=0),
+        geometry_mm=PAPER_GEOMETRY_MM,
         truth_mm=truth,
         raw_mm=raw,
         frame_sent=np.ones(n_frames, dtype=bool),

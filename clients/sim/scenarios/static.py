@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .base import PAPER_NOISE_STD_MM, Scenario, measured
-from .paper import PAPER_FIDUCIALS_MM
+from .paper import PAPER_FIDUCIALS_MM, PAPER_GEOMETRY_MM
 
 
 def generate(
@@ -35,7 +35,7 @@ def generate(
         name="static",
         rate_hz=rate_hz,
         fiducial_ids=np.arange(1, 5),
-        geometry_mm=PAPER_FIDUCIALS_MM - PAPER_FIDUCIALS_MM.mean(axis=0),
+        geometry_mm=PAPER_GEOMETRY_MM,
         truth_mm=truth,
         raw_mm=raw,
         frame_sent=np.ones(n_frames, dtype=bool),
