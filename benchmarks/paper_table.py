@@ -31,7 +31,7 @@ import sys
 import numpy as np
 from numpy.typing import NDArray
 
-from kf_clients.sim.scenarios.paper import BURN_IN_FRAMES, generate
+from kf_clients.sim.scenarios.paper import BURN_IN_FRAMES, PAPER_TABLE, generate
 from kf_service.core import FilterBank, PaperNoise
 
 FloatArray = NDArray[np.float64]
@@ -42,23 +42,6 @@ R_MM2: FloatArray = np.array([0.15**2, 0.15**2, 0.21**2]).round(12)
 P0_DIAG = (1.0, 1.0, 1.0)
 READINGS = {"matching": 1e-6, "literal": 1e-3}  # name -> q of Q = q·I
 AXES = "XYZ"
-
-#: Table 1 of the paper, per (fiducial, axis): MSE without KF, MSE with KF,
-#: error variance without KF, error variance with KF (mm²).
-PAPER_TABLE: dict[tuple[int, str], tuple[float, float, float, float]] = {
-    (1, "X"): (2.1e-2, 3.33e-4, 2.09e-2, 2.47e-4),
-    (1, "Y"): (2.24e-2, 2.51e-4, 2.24e-2, 2.41e-4),
-    (1, "Z"): (4.49e-2, 4.87e-4, 4.49e-2, 4.39e-4),
-    (2, "X"): (2.17e-2, 7.51e-4, 2.17e-2, 6.49e-4),
-    (2, "Y"): (2.3e-2, 2.35e-4, 2.30e-2, 2.35e-4),
-    (2, "Z"): (4.28e-2, 9.46e-4, 4.27e-2, 5.67e-4),
-    (3, "X"): (2.28e-2, 8.07e-4, 2.28e-2, 7.22e-4),
-    (3, "Y"): (2.25e-2, 4.23e-4, 2.25e-2, 4.2e-4),
-    (3, "Z"): (4.32e-2, 8.44e-4, 4.32e-2, 7.62e-4),
-    (4, "X"): (2.36e-2, 5.05e-4, 2.35e-2, 3.69e-4),
-    (4, "Y"): (2.02e-2, 3.87e-4, 2.02e-2, 3.66e-4),
-    (4, "Z"): (4.14e-2, 4.5e-4, 4.13e-2, 4.43e-4),
-}
 
 
 def filter_all(raw_mm: FloatArray, q: float, r_mm2: FloatArray, rate_hz: float) -> FloatArray:

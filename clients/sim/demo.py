@@ -40,7 +40,7 @@ from ..analysis import error_table
 from .cli import build_scenarios
 from .publish import Message, pace, scenario_messages, scenario_publishers
 from .scenarios.base import Scenario
-from .scenarios.paper import BURN_IN_FRAMES
+from .scenarios.paper import BURN_IN_FRAMES, PAPER_TABLE
 
 START_TIMEOUT_S = 10.0
 STOP_TIMEOUT_S = 5.0
@@ -50,22 +50,6 @@ STOP_TIMEOUT_S = 5.0
 DRAIN_IDLE_S = 1.0
 DRAIN_MAX_S = 30.0
 AXES = "XYZ"
-
-#: The paper's Table 1 (simulated dataset), MSE in mm²: (fiducial, axis) -> (raw, KF).
-PAPER_MSE_MM2: dict[tuple[int, str], tuple[float, float]] = {
-    (1, "X"): (2.1e-2, 3.33e-4),
-    (1, "Y"): (2.24e-2, 2.51e-4),
-    (1, "Z"): (4.49e-2, 4.87e-4),
-    (2, "X"): (2.17e-2, 7.51e-4),
-    (2, "Y"): (2.3e-2, 2.35e-4),
-    (2, "Z"): (4.28e-2, 9.46e-4),
-    (3, "X"): (2.28e-2, 8.07e-4),
-    (3, "Y"): (2.25e-2, 4.23e-4),
-    (3, "Z"): (4.32e-2, 8.44e-4),
-    (4, "X"): (2.36e-2, 5.05e-4),
-    (4, "Y"): (2.02e-2, 3.87e-4),
-    (4, "Z"): (4.14e-2, 4.5e-4),
-}
 
 
 class DemoError(RuntimeError):
@@ -286,7 +270,7 @@ def paper_table(
     cells = []
     for fid, row in zip(scenario.fiducial_ids.tolist(), table, strict=True):
         for name, cell in zip(AXES, row, strict=True):
-            paper_raw, paper_kf = PAPER_MSE_MM2.get((fid, name), (math.nan, math.nan))
+            paper_raw, paper_kf = PAPER_TABLE.get((fid, name), (math.nan, math.nan))[:2]
             cells.append((cell.raw_mse, cell.filtered_mse, paper_raw, paper_kf))
             lines.append(
                 f"{f'fiducial {fid}, {name}':15}{cell.raw_mse:11.2e}{cell.filtered_mse:11.2e}"

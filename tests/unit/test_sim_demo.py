@@ -6,8 +6,9 @@ import re
 
 import numpy as np
 
-from kf_clients.sim.demo import PAPER_MSE_MM2, Collector, paper_table, rms_3d_mm
+from kf_clients.sim.demo import Collector, paper_table, rms_3d_mm
 from kf_clients.sim.scenarios import paper
+from kf_clients.sim.scenarios.paper import PAPER_TABLE
 from kf_service.wire import Alert, FilteredFiducial, FilteredFrame, encode
 
 
@@ -70,13 +71,13 @@ def test_paper_table_uses_frames_after_burn_in_that_came_back() -> None:
     assert raw_mse == float(f"{expected_raw:.2e}")
     assert 0.5e-4 < kf_mse < 2e-4
     assert abs(ratio - raw_mse / kf_mse) <= 0.02 * ratio  # the printed MSEs are rounded
-    assert (paper_raw, paper_kf) == PAPER_MSE_MM2[(1, "X")]
+    assert (paper_raw, paper_kf) == PAPER_TABLE[(1, "X")][:2]
 
 
 def test_paper_values_are_table_1_of_the_paper() -> None:
-    assert len(PAPER_MSE_MM2) == 12
-    raw = np.array([v[0] for v in PAPER_MSE_MM2.values()])
-    kf = np.array([v[1] for v in PAPER_MSE_MM2.values()])
+    assert len(PAPER_TABLE) == 12
+    raw = np.array([v[0] for v in PAPER_TABLE.values()])
+    kf = np.array([v[1] for v in PAPER_TABLE.values()])
     assert raw.min() >= 2.0e-2 and raw.max() <= 4.5e-2
     assert kf.min() >= 2.3e-4 and kf.max() <= 9.5e-4
-    assert PAPER_MSE_MM2[(2, "Z")] == (4.28e-2, 9.46e-4)
+    assert PAPER_TABLE[(2, "Z")][:2] == (4.28e-2, 9.46e-4)

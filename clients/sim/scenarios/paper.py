@@ -28,6 +28,23 @@ PAPER_CENTRE_MM = PAPER_FIDUCIALS_MM.mean(axis=0)
 PAPER_GEOMETRY_MM = PAPER_FIDUCIALS_MM - PAPER_CENTRE_MM
 OMEGA_RAD_S = np.array([0.001, 0.001, 0.001])
 ACCEL_MM_S2 = np.array([0.1, 0.1, 0.1])
+#: Table 1 of the paper, per (fiducial, axis): MSE without KF, MSE with KF,
+#: error variance without KF, error variance with KF (mm²).
+PAPER_TABLE: dict[tuple[int, str], tuple[float, float, float, float]] = {
+    (1, "X"): (2.1e-2, 3.33e-4, 2.09e-2, 2.47e-4),
+    (1, "Y"): (2.24e-2, 2.51e-4, 2.24e-2, 2.41e-4),
+    (1, "Z"): (4.49e-2, 4.87e-4, 4.49e-2, 4.39e-4),
+    (2, "X"): (2.17e-2, 7.51e-4, 2.17e-2, 6.49e-4),
+    (2, "Y"): (2.3e-2, 2.35e-4, 2.30e-2, 2.35e-4),
+    (2, "Z"): (4.28e-2, 9.46e-4, 4.27e-2, 5.67e-4),
+    (3, "X"): (2.28e-2, 8.07e-4, 2.28e-2, 7.22e-4),
+    (3, "Y"): (2.25e-2, 4.23e-4, 2.25e-2, 4.2e-4),
+    (3, "Z"): (4.32e-2, 8.44e-4, 4.32e-2, 7.62e-4),
+    (4, "X"): (2.36e-2, 5.05e-4, 2.35e-2, 3.69e-4),
+    (4, "Y"): (2.02e-2, 3.87e-4, 2.02e-2, 3.66e-4),
+    (4, "Z"): (4.14e-2, 4.5e-4, 4.13e-2, 4.43e-4),
+}
+
 #: The paper excludes the first 0.5 s (100 frames at 200 fps) from its MSE.
 BURN_IN_FRAMES = 100
 
