@@ -90,23 +90,25 @@ class Prior(NamedTuple):
 
 def predict(bank: FilterBank, dt_s: float) -> Prior:
     """What ``bank`` expects to measure after ``dt_s`` seconds (no state is changed)."""
-    h = _first_row_of_a(dt_s)
+    dt_cov = _covariance_interval(bank, dt_s)
     # p⁻ = H A x
-    return Prior(bank.x @ h, _innovation_var(bank, dt_s, h))
+    position = bank.x @ _first_row_of_a(dt_s)
+    return Prior(position, _innovation_var(bank, dt_cov, _first_row_of_a(dt_cov)))
 
 
 class Predictor:
     """``predict`` for one tracker's gate, with what does not change between frames kept.
 
-    The innovation variance depends only on the bank's covariance groups and ``dt``: once
-    the gain has frozen the bank stops replacing ``pg``, so the variance is computed once
-    and reused until ``pg`` (always replaced, never written in place), the row-to-group
-    map or ``dt`` changes. The returned variance is read-only and shared between frames.
+    The innovation variance depends only on the bank's covariance groups and the interval
+    its covariance moves by: once the gain has frozen the bank stops replacing ``pg``, so
+    the variance is computed once and reused until ``pg`` (always replaced, never written
+    in place), the row-to-group map or that interval changes. The returned variance is
+    read-only and shared between frames.
     """
 
     def __init__(self) -> None:
-        self._dt = math.nan
-        self._h = _first_row_of_a(0.0)
+        self._dt_state = self._dt_cov = math.nan
+        self._h_state = self._h_cov = _first_row_of_a(0.0)
         self._bank: FilterBank | None = None
         self._pg: FloatArray | None = None
         self._group: list[int] = []
@@ -114,17 +116,29 @@ class Predictor:
 
     def __call__(self, bank: FilterBank, dt_s: float) -> Prior:
         """The same as ``predict(bank, dt_s)``, bit for bit."""
-        if dt_s != self._dt:
-            self._h = _first_row_of_a(dt_s)
-            self._dt = dt_s
+        if dt_s != self._dt_state:
+            self._h_state, self._dt_state = _first_row_of_a(dt_s), dt_s
+        dt_cov = _covariance_interval(bank, dt_s)
+        if dt_cov != self._dt_cov:
+            self._h_cov, self._dt_cov = _first_row_of_a(dt_cov), dt_cov
             self._pg = None
         group = bank.group.tolist()
         # Holding ``pg`` keeps its identity from being reused by a later array.
         if bank is not self._bank or bank.pg is not self._pg or group != self._group:
-            var = _innovation_var(bank, dt_s, self._h)
+            var = _innovation_var(bank, dt_cov, self._h_cov)
             var.flags.writeable = False
             self._bank, self._pg, self._group, self._var = bank, bank.pg, group, var
-        return Prior(bank.x @ self._h, self._var)
+        return Prior(bank.x @ self._h_state, self._var)
+
+
+def _covariance_interval(bank: FilterBank, dt_s: float) -> float:
+    """The interval ``bank``'s covariance will move by on a step of ``dt_s``, s.
+
+    ``dt_s`` itself, unless it is timing jitter of the bank's reference interval
+    (``FilterBank.is_jitter``): then the state moves by ``dt_s`` and the covariance by
+    the reference.
+    """
+    return bank.covariance_interval_s if bank.is_jitter(dt_s) else dt_s
 
 
 def _first_row_of_a(dt_s: float) -> FloatArray:

@@ -25,6 +25,14 @@ Why it is fast, and still exactly the paper's filter:
    the innovation ``y`` and ``S⁻¹ y`` (for the NIS), is a single (N, 18) × (18, 18)
    product, until ``dt`` or the noise model changes, a fiducial is missed or a filter
    restarts. In a long session at 200 fps that is almost every frame.
+4. A tracker's timestamps jitter: consecutive intervals differ by microseconds (a
+   software-stamped one, by tens or hundreds). An interval within ``DT_JITTER_RTOL`` of
+   the one the covariance was last propagated with is the same camera interval, timed
+   a little differently: the state moves with the exact ``A(dt)`` and the covariance
+   and gain keep the reference interval. Without this, ``P`` would change on every
+   frame, never converge, and the frozen-gain step above would never be used. Only
+   the gain is approximated (by a relative amount of the order of the jitter, which
+   costs a second-order amount of precision); the prediction of the state is exact.
 """
 
 from __future__ import annotations
@@ -51,6 +59,10 @@ _UNINITIALISED = -1
 _WIDTH = 18
 #: Distinct frame intervals whose (A, Q) blocks are kept.
 _BLOCK_CACHE_SIZE = 16
+#: Relative deviation from the reference frame interval below which an interval counts
+#: as timing jitter of the same camera interval (see point 4 above): 10 %, 0.5 ms at
+#: 200 fps. A dropped frame (twice the interval) is far outside it.
+DT_JITTER_RTOL = 0.1
 
 
 def _row_dot_einsum(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -125,11 +137,16 @@ class FilterBank:
         self._dt_cached = math.nan
         self._a = np.eye(3)
         self._q = np.zeros((3, 3))
-        # (A, Q) of the last few distinct dt: a tracker's timestamps jitter between a
-        # handful of intervals, and building the two blocks costs more than a lookup.
-        self._blocks: dict[float, tuple[FloatArray, FloatArray]] = {}
+        # The blocks of the last few distinct reference intervals (a dropped frame comes
+        # and goes): building them costs more than a lookup.
+        self._blocks: dict[float, _Blocks] = {}
         self._all_live = n == 0
-        self._steady: _SteadyGain | None = None
+        # The frozen gain, once the single covariance has converged.
+        self._steady: _FusedStep | None = None
+        # Read-only results shared by every fused step.
+        self._all_true = np.broadcast_to(True, (n,))
+        self._all_false = np.broadcast_to(False, (n,))
+        self._ones = np.ones((n, 1))
 
     # -- public -------------------------------------------------------------------
 
@@ -161,54 +178,95 @@ class FilterBank:
                 uninitialised filter starts it.
             dt_s: time since the previous step, seconds, > 0.
         """
-        gain = self._steady
-        # The common case first, with as few checks as are needed: a frozen gain exists
-        # only for the cached dt, which was validated when it was cached.
-        if gain is not None and dt_s == self._dt_cached and z_mm.shape == self._z_shape:
-            steady = self._step_steady(z_mm, gain)
-            if steady is not None:
-                return steady
         if z_mm.shape != self._z_shape:
             raise ValueError(f"z_mm must have shape ({self.n}, 3), got {z_mm.shape}")
+        if dt_s != self._dt_cached:
+            self._set_interval(dt_s)
+        frozen = self._steady
+        if frozen is not None:
+            # The common case: the gain has converged and stays.
+            result = self._step_fused(z_mm, frozen)
+            if result is not None:
+                return result
+        elif self._all_live and self.pg.shape[0] == 1:
+            # One covariance for every filter, not yet converged: the same single
+            # product, with this step's gain built first.
+            p = self.pg[0]
+            fused = _FusedStep.out_of(p, self.r_mm2, self._blocks[self._dt_cached], self._ones)
+            result = self._step_fused(z_mm, fused)
+            if result is not None:
+                self.pg = fused.p_next[None]
+                if _has_converged(p, fused.p_next):
+                    frozen = _FusedStep.out_of(
+                        fused.p_next, self.r_mm2, self._blocks[self._dt_cached], self._ones
+                    )
+                    # Handed out with every later result: nobody may write into them.
+                    frozen.std_rows.flags.writeable = False
+                    frozen.s_rows.flags.writeable = False
+                    self._steady = frozen
+                return result
+        return self._step_general(z_mm)
+
+    def is_jitter(self, dt_s: float) -> bool:
+        """Whether a step of ``dt_s`` keeps the covariance's reference interval.
+
+        True when ``dt_s`` is within ``DT_JITTER_RTOL`` of the interval the covariance
+        was last propagated with (and differs from it): the state then moves by
+        ``dt_s`` exactly and ``P`` and the gain by the reference interval.
+        """
+        reference = self._dt_cached
+        return dt_s != reference and abs(dt_s - reference) <= DT_JITTER_RTOL * reference
+
+    @property
+    def covariance_interval_s(self) -> float:
+        """The frame interval the covariance was last propagated with, s (NaN before)."""
+        return self._dt_cached
+
+    def _set_interval(self, dt_s: float) -> None:
+        """Prepare a step of ``dt_s`` that differs from the reference interval."""
+        if self.is_jitter(dt_s):
+            # A(dt) = A(dt_ref) · A(dt − dt_ref): the state alone moves by the small
+            # difference now, and the step proper moves it by the reference interval.
+            self._advance_state(transition_block(dt_s - self._dt_cached))
+            return
         if not dt_s > 0.0:
             raise ValueError("dt_s must be positive")
-        if dt_s != self._dt_cached:
-            blocks = self._blocks.get(dt_s)
-            if blocks is None:
-                if len(self._blocks) >= _BLOCK_CACHE_SIZE:
-                    self._blocks.clear()
-                blocks = self._blocks[dt_s] = (transition_block(dt_s), self.noise.q_block(dt_s))
-            self._a, self._q = blocks
-            self._dt_cached = dt_s
-            self._steady = None
-        pg_before = self.pg
-        result = self._step_general(z_mm)
-        every_row_updated = self._all_live and bool(result.updated.all())
-        if every_row_updated and self.pg.shape[0] == 1 and pg_before.shape[0] == 1:
-            self._steady = _SteadyGain.if_converged(
-                pg_before[0], self.pg[0], self.r_mm2, self._a, self._q, self.n
-            )
-        return result
+        if dt_s not in self._blocks:
+            if len(self._blocks) >= _BLOCK_CACHE_SIZE:
+                self._blocks.clear()
+            self._blocks[dt_s] = _Blocks.over(dt_s, self.noise)
+        self._a, self._q = self._blocks[dt_s].a, self._blocks[dt_s].q
+        self._dt_cached = dt_s
+        self._steady = None
 
-    # -- the steady state: every filter updates with the same frozen gain -------------
+    def _advance_state(self, a: FloatArray) -> None:
+        """``x ← A x`` for every filter, ``a`` (3, 3); the covariance is not touched."""
+        # A fresh buffer: the last result handed out views of this one.
+        self._w = self._w.copy()
+        x = self.x
+        x[...] = x.dot(a.T)
 
-    def _step_steady(self, z_mm: FloatArray, gain: _SteadyGain) -> StepResult | None:
-        """The frozen-gain step, or None (nothing changed) if a fiducial was not seen."""
+    # -- one covariance for every filter: the step is a single product ----------------
+
+    def _step_fused(self, z_mm: FloatArray, fused: _FusedStep) -> StepResult | None:
+        """The step of every filter by one fused matrix, or None (the state unchanged)
+        if a fiducial was not seen."""
         # ``ndarray.dot`` rather than ``@``: for these tiny operands the call overhead
         # dominates, and ``dot`` reaches BLAS with about half of it (measured).
+        # Any non-finite coordinate (not seen) makes the sum non-finite: the general step
+        # takes the frame. (Checked first: inf × 0 in the product would be NaN.)
+        if not math.isfinite(z_mm.sum()):
+            return None
         w = self._w
         w[:, 9:12] = z_mm
         # [x_k | 0 | y_k | S⁻¹ y_k] = [x_{k-1} | z_k | · | ·] · G, where per axis
         #   x_k = (I − K H) A x_{k-1} + K z_k   (= x⁻ + K (z − H x⁻), x⁻ = A x_{k-1})
         #   y_k = z_k − H A x_{k-1}             (the innovation)
-        out = w.dot(gain.g)
+        out = w.dot(fused.g)
         y = out[:, 12:15]
         # NIS = yᵀ S⁻¹ y  (S diagonal across axes): one row-wise dot, the product
         # having already scaled the second factor
         nis = _row_dot(y, out[:, 15:])
-        # A non-finite z (not seen) poisons this sum; the general step redoes the frame.
-        if not math.isfinite(nis.dot(gain.ones_n)):
-            return None
         # The product is the next buffer; earlier results keep their own arrays.
         self._w = out
         # Positional: keyword construction of a NamedTuple costs ~0.4 µs, a tenth of
@@ -216,15 +274,15 @@ class FilterBank:
         return StepResult(
             out[:, 0:9:3],  # position_mm
             out[:, 1:9:3],  # velocity_mm_s
-            gain.std_rows,  # std_mm
+            fused.std_rows,  # std_mm
             y,  # innovation_mm
-            gain.s_rows,  # innovation_var_mm2
+            fused.s_rows,  # innovation_var_mm2
             nis,
-            gain.all_true,  # updated
-            gain.all_false,  # initialised
+            self._all_true,  # updated
+            self._all_false,  # initialised
         )
 
-    # -- any other step: missing fiducials, restarts, a new dt ---------------------------
+    # -- any other step: missing fiducials, restarts, several covariance groups ----------
 
     def _step_general(self, z_mm: FloatArray) -> StepResult:
         n, a, q = self.n, self._a, self._q
@@ -404,57 +462,77 @@ class FilterBank:
             self._steady = None
 
 
-class _SteadyGain(NamedTuple):
-    """The frozen gain of a converged single-group bank, laid out for one product.
+def _has_converged(p_before: FloatArray, p_after: FloatArray) -> bool:
+    """Whether one step moved the per-axis covariance (3, 3, 3) by < ``MERGE_RTOL``."""
+    return bool(np.abs(p_after - p_before).max() <= MERGE_RTOL * np.abs(p_after).max())
 
-    ``g`` is (18, 18); the ``*_rows`` arrays are read-only (N, 3) views handed out as
-    results, built once here rather than on every frame.
+
+# Where the per-axis parts sit in the fused matrix, as flat indices: the state block of
+# axis ``i`` is rows and columns 3i..3i+2, its measurement row is 9 + i.
+_AXIS = np.arange(3)[:, None, None]
+_STATE_BLOCKS = (
+    (3 * _AXIS + np.arange(3)[None, :, None]) * _WIDTH + 3 * _AXIS + np.arange(3)[None, None, :]
+).ravel()
+_GAIN_ROWS = (
+    (9 + np.arange(3)[:, None]) * _WIDTH + 3 * np.arange(3)[:, None] + np.arange(3)
+).ravel()
+
+
+class _Blocks(NamedTuple):
+    """What one reference interval fixes: ``A`` and ``Q`` per axis (3, 3), and the
+    parts of the fused step matrix that do not depend on the gain (18, 18)."""
+
+    a: FloatArray
+    q: FloatArray
+    template: FloatArray
+
+    @staticmethod
+    def over(dt_s: float, noise: ProcessNoise) -> _Blocks:
+        a = transition_block(dt_s)
+        template = np.zeros((_WIDTH, _WIDTH))
+        for axis in range(3):
+            block = slice(3 * axis, 3 * axis + 3)
+            # x⁻ = A x, transposed because the state is a row vector here
+            template[block, block] = a.T
+            # y = z − H A x
+            template[block, 12 + axis] = -a[0]
+            template[9 + axis, 12 + axis] = 1.0
+        return _Blocks(a, noise.q_block(dt_s), template)
+
+
+class _FusedStep(NamedTuple):
+    """One step of a single-covariance bank as one (18, 18) product.
+
+    ``[x | z | · | ·] · g = [x_k | 0 | y | S⁻¹ y]`` row by row. ``p_next`` is the
+    posterior covariance after the step, (3, 3, 3); ``std_rows`` and ``s_rows`` are the
+    (N, 3) position std (mm) and innovation variance (mm²) handed out as results.
     """
 
     g: FloatArray
+    p_next: FloatArray
     std_rows: FloatArray
     s_rows: FloatArray
-    all_true: BoolArray
-    all_false: BoolArray
-    ones_n: FloatArray
 
     @staticmethod
-    def if_converged(
-        p_before: FloatArray,
-        p_after: FloatArray,
-        r_mm2: FloatArray,
-        a: FloatArray,
-        q: FloatArray,
-        n: int,
-    ) -> _SteadyGain | None:
-        """The gain of every later step, if the last one moved ``P`` by < ``MERGE_RTOL``.
-
-        ``p_before`` and ``p_after`` are one group's per-axis posteriors, (3, 3, 3).
-        """
-        if np.abs(p_after - p_before).max() > MERGE_RTOL * np.abs(p_after).max():
-            return None
+    def out_of(p: FloatArray, r_mm2: FloatArray, blocks: _Blocks, ones: FloatArray) -> _FusedStep:
+        """The step out of the per-axis posterior ``p`` (3, 3, 3); ``ones`` is (N, 1)."""
+        a = blocks.a
         # P⁻ = A P Aᵀ + Q
-        p_prior = a @ p_after @ a.T + q
-        # S = H P⁻ Hᵀ + R
+        p_prior = np.matmul(np.matmul(a, p), a.T) + blocks.q
+        # S = H P⁻ Hᵀ + R   (scalar per axis)
         s = p_prior[:, 0, 0] + r_mm2
-        # K = P⁻ Hᵀ S⁻¹
+        # K = P⁻ Hᵀ S⁻¹    (a 3-vector per axis)
         k = p_prior[:, :, 0] / s[:, None]
-        g = np.zeros((_WIDTH, _WIDTH))
-        for axis in range(3):
-            block = slice(3 * axis, 3 * axis + 3)
-            # (I − K H) A, transposed because the state is a row vector here
-            m = (np.eye(3) - np.outer(k[axis], [1.0, 0.0, 0.0])) @ a
-            g[block, block] = m.T
-            g[9 + axis, block] = k[axis]
-            # y = z − H A x, and S⁻¹ y beside it
-            g[block, 12 + axis] = -a[0]
-            g[9 + axis, 12 + axis] = 1.0
-            g[:, 15 + axis] = g[:, 12 + axis] / s[axis]
-        return _SteadyGain(
-            g=g,
-            std_rows=np.broadcast_to(np.sqrt(p_after[:, 0, 0]), (n, 3)),
-            s_rows=np.broadcast_to(s, (n, 3)),
-            all_true=np.broadcast_to(True, (n,)),
-            all_false=np.broadcast_to(False, (n,)),
-            ones_n=np.ones(n),
+        # P = (I − K H) P⁻ = P⁻ − K (H P⁻)
+        p_next = p_prior - k[:, :, None] * p_prior[:, None, 0, :]
+        g = blocks.template.copy()
+        flat = g.reshape(-1)  # a view: the copy is contiguous
+        # x_k = (I − K H) A x + K z: the state block is Aᵀ − (H A)ᵀ Kᵀ per axis
+        flat[_STATE_BLOCKS] = (a.T - a[0][None, :, None] * k[:, None, :]).ravel()
+        flat[_GAIN_ROWS] = k.ravel()
+        # S⁻¹ y beside y
+        g[:, 15:] = blocks.template[:, 12:15] / s
+        # (N, 1) × (3,): fresh (N, 3) rows, cheaper than a broadcast view to build
+        return _FusedStep(
+            g=g, p_next=p_next, std_rows=ones * np.sqrt(p_next[:, 0, 0]), s_rows=ones * s
         )

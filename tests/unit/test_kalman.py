@@ -16,6 +16,7 @@ from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
 from kf_service.core import FilterBank, PaperNoise, ProcessNoise, WhiteJerkNoise
+from kf_service.core.kalman import DT_JITTER_RTOL
 from kf_service.core.noise import transition_block
 from kf_service.core.textbook import H, TextbookFilter, process_noise_9, transition_9
 
@@ -83,14 +84,15 @@ def covariance_9(bank: FilterBank, i: int) -> FloatArray:
 
 
 class PathCounter:
-    """Counts the bank's steady steps and group merges by wrapping its private methods."""
+    """Counts the bank's frozen-gain steps and group merges by wrapping its private
+    methods."""
 
     def __init__(self, bank: FilterBank) -> None:
         self.steady_steps = 0
         self.left_steady = 0
         self.merges = 0
         self.max_groups = 0
-        step, steady, merge = bank.step, bank._step_steady, bank._merge_groups
+        step, fused, merge = bank.step, bank._step_fused, bank._merge_groups
 
         def counted_step(z: FloatArray, dt_s: float) -> object:
             was_steady = bank._steady is not None
@@ -98,9 +100,10 @@ class PathCounter:
             self.left_steady += was_steady and bank._steady is None
             return result
 
-        def counted_steady(*args: object) -> object:
-            result = steady(*args)  # type: ignore[arg-type]
-            self.steady_steps += result is not None
+        def counted_fused(z: FloatArray, step: object) -> object:
+            frozen = step is bank._steady
+            result = fused(z, step)  # type: ignore[arg-type]
+            self.steady_steps += frozen and result is not None
             return result
 
         def counted_merge() -> None:
@@ -110,7 +113,7 @@ class PathCounter:
             self.merges += bank.pg.shape[0] < before
 
         bank.step = counted_step  # type: ignore[method-assign,assignment]
-        bank._step_steady = counted_steady  # type: ignore[method-assign,assignment]
+        bank._step_fused = counted_fused  # type: ignore[method-assign,assignment]
         bank._merge_groups = counted_merge  # type: ignore[method-assign]
 
 
@@ -193,6 +196,94 @@ def test_bank_matches_textbook_filter(model: str, seed: int) -> None:
     assert paths.left_steady >= (3 if model == "white_jerk" else 1)
     if model == "white_jerk":
         assert bank._steady is not None, "the gain should have refrozen after each event"
+
+
+# -- a jittering frame interval -------------------------------------------------------
+
+
+class SplitIntervalFilter(TextbookFilter):
+    """The textbook filter with ``FilterBank``'s rule for a jittering interval: the state
+    moves by the frame's own interval, the covariance by the reference interval, which
+    changes only when an interval differs from it by more than ``DT_JITTER_RTOL``."""
+
+    def __init__(self, *args: object) -> None:
+        super().__init__(*args)  # type: ignore[arg-type]
+        self.reference_s = float("nan")
+
+    def step(self, z_mm: FloatArray, dt_s: float) -> None:
+        if not abs(dt_s - self.reference_s) <= DT_JITTER_RTOL * self.reference_s:
+            self.reference_s = dt_s
+        if self.x is None or self.P is None:
+            super().step(z_mm, dt_s)
+            return
+        # x⁻ = A(dt) x, P⁻ = A(ref) P A(ref)ᵀ + Q(ref): the textbook's step over the
+        # reference interval, from the state first moved by the difference.
+        self.x = transition_9(dt_s - self.reference_s) @ self.x
+        super().step(z_mm, self.reference_s)
+
+
+def jittered_session(seed: int, n: int, n_frames: int, jitter: float) -> tuple[Session, FloatArray]:
+    """Hand-like motion at 200 fps with each interval off by up to ``jitter`` (relative),
+    one dropped frame and one fiducial missing for a frame near the end; and its truth,
+    (T, N, 3) mm."""
+    rng = np.random.default_rng(seed)
+    dts = 0.005 * (1.0 + rng.uniform(-jitter, jitter, n_frames))
+    dts[n_frames - 400] = 0.010
+    t = np.cumsum(dts)[:, None, None]
+    start = rng.uniform(-200.0, 200.0, size=(n, 3)) + np.array([0.0, 0.0, 1200.0])
+    truth = start + 40.0 * np.sin(2.0 * np.pi * 0.3 * t + rng.uniform(0, 6, size=(n, 3)))
+    z = truth + rng.normal(size=truth.shape) * np.sqrt(R_MM2)
+    z[n_frames - 200, 1] = np.nan
+    return Session(z_mm=z, dt_s=dts), truth
+
+
+@pytest.mark.parametrize("model", sorted(NOISES))
+def test_jittering_interval_moves_the_state_exactly_and_keeps_the_gain(model: str) -> None:
+    noise = NOISES[model][0]
+    session, _ = jittered_session(seed=4, n=3, n_frames=6000, jitter=0.04)
+    n = session.z_mm.shape[1]
+    bank = FilterBank(n, noise, R_MM2, P0_DIAG)
+    paths = PathCounter(bank)
+    reference = [SplitIntervalFilter(noise, R_MM2, P0_DIAG) for _ in range(n)]
+    worst = {"x": 0.0, "P": 0.0}
+    for z, dt in zip(session.z_mm, session.dt_s, strict=True):
+        bank.step(z, float(dt))
+        for i, filt in enumerate(reference):
+            filt.step(z[i], float(dt))
+            assert filt.x is not None and filt.P is not None
+            worst["x"] = max(worst["x"], state_error(bank.x[i].reshape(9), filt.x))
+            worst["P"] = max(worst["P"], relative_error(covariance_9(bank, i), filt.P))
+    print(f"worst relative errors: {worst}")
+    assert all(err <= TOLERANCE for err in worst.values()), worst
+    # The jitter did not keep the gain from freezing, nor a dropped frame from
+    # unfreezing it: most frames took the frozen-gain step.
+    assert paths.steady_steps > 2000
+    assert paths.left_steady >= 1
+
+
+def test_jitter_costs_almost_no_precision() -> None:
+    # Against the exact filter (the covariance moved by every frame's own interval), on
+    # the same jittered data: the frozen gain of the reference interval is within a
+    # percent of the optimal one and loses a second-order amount of precision.
+    noise = WhiteJerkNoise(1e5)
+    session, truth = jittered_session(seed=5, n=4, n_frames=3000, jitter=0.05)
+    n = session.z_mm.shape[1]
+    bank = FilterBank(n, noise, R_MM2, (1.0, 1e4, 1e6))
+    exact = [TextbookFilter(noise, R_MM2, (1.0, 1e4, 1e6)) for _ in range(n)]
+    dt = session.dt_s
+    err_bank, err_exact = [], []
+    for k, (z, dt_k) in enumerate(zip(session.z_mm, dt, strict=True)):
+        result = bank.step(z, float(dt_k))
+        for f, z_f in zip(exact, z, strict=True):
+            f.step(z_f, float(dt_k))
+        if k >= 500:
+            exact_mm = np.array([f.position_mm for f in exact])
+            err_bank.append(result.position_mm - truth[k])
+            err_exact.append(exact_mm - truth[k])
+    rms_bank = float(np.sqrt(np.mean(np.square(err_bank))))
+    rms_exact = float(np.sqrt(np.mean(np.square(err_exact))))
+    print(f"RMS error: bank {rms_bank:.5f} mm, exact {rms_exact:.5f} mm")
+    assert rms_bank <= 1.02 * rms_exact
 
 
 # -- bank vs filterpy ----------------------------------------------------------------------
