@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from .covered import StepEstimate, StillAnchor, fuse, reconstruction_gain
 from .geometry import DeletionTest, RigidFit, RigidFitter, map_geometry
 from .kalman import StepResult
 from .occlusion import LatchSettings, OcclusionLatch, StepTest, WindowMean
@@ -31,6 +32,11 @@ IntArray = NDArray[np.int64]
 #: Frames a fiducial may go unmeasured (spike rejections, a missed frame) and still
 #: enter the pose fit with its predicted position.
 COAST_TRUST_FRAMES = 2
+
+#: A covered fiducial is anchored to its pre-cover position only while every trusted
+#: fiducial's filtered speed is below this, mm/s (the adaptive model's
+#: ``still_speed_mm_s``): the anchor neglects rotation.
+ANCHOR_SPEED_MM_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -145,6 +151,11 @@ class ArrayJudge:
         self._alarm = False
         self._raised_by_geometry = False
         self._sigma = np.sqrt(r_mm2)
+        self._anchor = StillAnchor(n)
+        self._blend: dict[tuple[bytes, int], FloatArray] = {}
+        self._gains: dict[tuple[bytes, int], FloatArray] = {}
+        self._steps_b: dict[int, StepEstimate] = {}
+        self._r_cov = np.diag(np.asarray(r_mm2, dtype=np.float64))
 
     def drop(self, rows: BoolArray) -> None:
         """Forget ``rows`` (their filters were reset)."""
@@ -161,17 +172,20 @@ class ArrayJudge:
         seen = np.isfinite(z_mm).all(axis=1) & live
         self._push_detection(z_mm, result, seen)
         geo_levels = self._deletion_levels()
+        newly_latched = False
         if not self._latch.latched.any():
             candidate, level, by_geometry = self._candidate(frame, geo_levels)
             self._latch.update_raise(candidate, level)
             if self._latch.latched.any():
                 self._clear.clear(np.ones(self.n, dtype=bool))
                 self._raised_by_geometry = by_geometry
+                newly_latched = True
         latched = self._latch.latched.copy()
         any_latched = bool(latched.any())
         trusted = live & ~latched & (frame.age > settings.clear_window)
         trusted &= frame.unseen <= COAST_TRUST_FRAMES
         fit = self._fitter.fit(result.position_mm, trusted)
+        anchored, covered = self._covered(frame, fit, trusted, latched, newly_latched)
         untrusted = ~trusted | ~seen
         shift = np.full(self.n, np.nan)
         restart = np.zeros(self.n, dtype=bool)
@@ -183,7 +197,9 @@ class ArrayJudge:
             # against the others' pose.
             use_geometry = self._raised_by_geometry and geo_levels is not None
             own_level = float(geo_levels[row]) if use_geometry and geo_levels is not None else None
-            shift[row] = self._update_clear(g, z_mm, fit, row, seen[row], own_level)
+            shift[row] = self._update_clear(
+                g, z_mm, fit, row, seen[row], own_level, anchored.get(row)
+            )
             if not np.isfinite(shift[row]) and frame.measured_mm is not None:
                 # Raised on a frame whose measurement the spike gate held back (a step
                 # trips it for a frame or two): size the shift from the measurement
@@ -205,6 +221,8 @@ class ArrayJudge:
             if rebuild.any():
                 position, velocity, std = position.copy(), velocity.copy(), std.copy()
                 placed = map_geometry(fit, g)
+                for row, estimate in covered.items():
+                    placed[row] = estimate
                 position[rebuild] = placed[rebuild]
                 # The array is rigid: its trusted fiducials' mean velocity and their
                 # largest 1-σ stand in for a fiducial that has no filter of its own.
@@ -228,6 +246,114 @@ class ArrayJudge:
             restart=restart,
         )
 
+    def _covered(
+        self,
+        frame: FrameInputs,
+        fit: RigidFit | None,
+        trusted: BoolArray,
+        latched: BoolArray,
+        newly_latched: bool,
+    ) -> tuple[dict[int, FloatArray], dict[int, FloatArray]]:
+        """Estimates of covered (or just uncovered) fiducials better than the pose's.
+
+        Returns the rows anchored on a still array (their estimates also feed the
+        clearing test) and every row with an estimate to publish instead of the
+        reconstruction, both as ``{row: position (3,) mm}``.
+        """
+        anchor, steps, result = self._anchor, self._steps_b, frame.result
+        anchor.push(result.position_mm)
+        anchored: dict[int, FloatArray] = {}
+        covered: dict[int, FloatArray] = {}
+        if not (newly_latched or steps or anchor.anchors):
+            return anchored, covered  # the common case: nothing covered
+        still = not frame.moving and self._slow(result, trusted)
+        if anchor.anchors and not still:
+            # Rotation is no longer negligible: the anchors end, and their clearing test
+            # gives way to the pose's (from a fresh window).
+            for row in anchor.anchors:
+                self._clear.clear(np.arange(self.n) == row)
+            anchor.stop_all()
+        latched_rows: list[int] = np.flatnonzero(latched).tolist()
+        for row in [row for row in steps if row not in latched_rows]:
+            del steps[row]
+        if newly_latched:
+            row = latched_rows[0]
+            steps[row] = StepEstimate()
+            if still and frame.still_run >= anchor.history:
+                # Only at the raise, and only if the still model covers the whole history:
+                # the reference must predate the cover, and the array not have turned.
+                anchor.start(row, trusted)
+        for row in [row for row in anchor.anchors if trusted[row]]:
+            anchor.stop(row)  # its restarted filter is trusted again
+        if fit is None:
+            return anchored, covered
+        g, position = self.settings.geometry_mm, result.position_mm
+        rotation = fit.rotation
+        for row in set(anchor.anchors) | set(steps):
+            rebuilt = rotation @ g[row] + fit.translation_mm
+            estimate = anchor.estimate(row, position, trusted)
+            step = steps.get(row)
+            if estimate is not None:
+                blend = rotation @ self._blend_gain(trusted, row) @ rotation.T
+                anchored[row] = covered[row] = estimate + blend @ (rebuilt - estimate)
+                z_row = frame.z_mm[row]
+                if step is not None and np.isfinite(z_row).all():
+                    step.add(z_row - anchored[row], self._r_cov)
+                continue
+            own = position[row]
+            if step is None or not np.isfinite(own).all():
+                continue
+            # The pose's reconstruction and the fiducial's own (shifted) filter, both in
+            # units of the trusted filters' variance: the reconstruction's covariance is
+            # the lever-arm gain K, the own filter's about the identity.
+            var = float(np.mean(result.std_mm[trusted] ** 2))
+            k_rec = var * (rotation @ self._gain(trusted, row) @ rotation.T)
+            k_own = var * np.eye(3)
+            step.add(own - rebuilt, k_rec + k_own)
+            known = step.value()
+            if known is not None:
+                b, b_cov = known
+                covered[row] = fuse(own - b, k_own + b_cov, rebuilt, k_rec)
+        return anchored, covered
+
+    @staticmethod
+    def _slow(result: StepResult, trusted: BoolArray) -> bool:
+        """Whether every trusted fiducial's filtered speed is below ``ANCHOR_SPEED_MM_S``.
+
+        The motion-adaptive filter says "moving" first; this also guards the other
+        models, which never do.
+        """
+        velocity = result.velocity_mm_s[trusted]
+        return bool((velocity * velocity).sum(axis=1).max(initial=0.0) < ANCHOR_SPEED_MM_S**2)
+
+    def _gain(self, trusted: BoolArray, row: int) -> FloatArray:
+        """``reconstruction_gain`` of ``row`` from the ``trusted`` rows, cached, (3, 3)."""
+        key = (trusted.tobytes(), row)
+        gain = self._gains.get(key)
+        if gain is None:
+            gain = reconstruction_gain(self.settings.geometry_mm, trusted, row)
+            self._gains[key] = gain
+        return gain
+
+    def _blend_gain(self, trusted: BoolArray, row: int) -> FloatArray:
+        """Weight of the pose's reconstruction against ``row``'s anchor, array frame (3, 3).
+
+        Both estimates' errors come from filters of the same kind, of variance ``σ²`` per
+        axis: the reconstruction's covariance is ``σ²·K`` (``reconstruction_gain``), the
+        anchor's about ``σ²·c·I`` with ``c = 1 + 2/m`` (its own error at the reference,
+        plus the change of the mean of the ``m`` carrying fiducials' errors). Their
+        inverse-variance fusion is ``anchor + c·(K + c·I)⁻¹·(rebuilt − anchor)``: the
+        anchor along the directions the pose magnifies, the pose where it is precise.
+        """
+        key = (trusted.tobytes(), row)
+        cached = self._blend.get(key)
+        if cached is not None:
+            return cached
+        c = 1.0 + 2.0 / int(trusted.sum())
+        gain = np.asarray(c * np.linalg.inv(self._gain(trusted, row) + c * np.eye(3)), np.float64)
+        self._blend[key] = gain
+        return gain
+
     def _update_clear(
         self,
         g: FloatArray,
@@ -236,14 +362,21 @@ class ArrayJudge:
         row: int,
         seen: bool,
         geometry_level: float | None,
+        anchored_mm: FloatArray | None,
     ) -> float:
         """Feed the latched fiducial's clearing test; returns its estimated shift, mm.
 
-        The shift is the window mean of its residual against the others' pose; the
-        clearing statistic is ``geometry_level`` when given, else that residual's.
+        The shift is the window mean of its residual against its anchored position
+        (``anchored_mm``, on a still array) or else against the others' pose. The
+        clearing statistic is that residual's, except that without an anchor a shift the
+        deletion test raised is cleared by ``geometry_level``.
         """
         leave_out = np.full((self.n, 3), np.nan)
-        if seen:
+        if anchored_mm is not None:
+            geometry_level = None  # the anchor's residual does not magnify the others' errors
+            if seen:
+                leave_out[row] = z_mm[row] - anchored_mm
+        elif seen:
             leave_out[row] = z_mm[row] - (fit.rotation @ g[row] + fit.translation_mm)
         self._clear.push(leave_out)
         mean = self._clear.mean()[row]

@@ -153,3 +153,82 @@ def test_hostile_frames_never_crash_and_published_rows_are_finite(seed: int) -> 
             if result.pose is not None:
                 assert np.isfinite(result.pose.rotation).all()
                 assert result.pose.used.sum() >= 3
+
+
+def covered_span(results: list[TrackResult], row: int, first: int, end: int) -> tuple[int, int]:
+    """Frames from the cover's start to its raise, and from its end to its clearing."""
+    occ = np.array([r.occluded for r in results])
+    assert not np.delete(occ, row, axis=1).any()
+    raised = int(np.flatnonzero(occ[first:end, row])[0])
+    cleared = int(np.flatnonzero(~occ[end:, row])[0])
+    return raised, cleared
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_covered_fiducial_1_on_a_still_array_keeps_its_pre_cover_position(seed: int) -> None:
+    # Rebuilt from the thin triangle 2-3-4 it would carry ~14× their error (about 0.5 mm
+    # RMS); anchored to its own filtered position from before the cover, it meets 0.15.
+    sc = occlusion.generate(seed, fiducial=1, shift_mm=0.5)
+    results = run(build_tracker(with_geometry(), "array", IDS), sc.raw_mm)
+    _, first, end = sc.events[0]
+    raised, cleared = covered_span(results, 0, first, end)
+    assert raised <= 25
+    # The clearing test is the measurement against the anchor, not against the pose.
+    assert cleared <= 50
+    covered = np.array([r.position_mm[0] for r in results[first + raised : end]])
+    assert all(r.status[0] == FiducialStatus.RECONSTRUCTED for r in results[first + raised : end])
+    err = np.linalg.norm(covered - sc.truth_mm[first + raised : end, 0], axis=1)
+    assert np.sqrt((err**2).mean()) < 0.1
+    # Its restarted filter is untrusted for a while: still anchored, so no jump to the pose.
+    after = np.array([r.position_mm[0] for r in results[end + cleared : end + cleared + 20]])
+    err_after = np.linalg.norm(after - sc.truth_mm[end + cleared : end + cleared + 20, 0], axis=1)
+    assert err_after.max() < 0.3
+    shift = results[end - 1].occlusion_shift_mm
+    assert shift is not None and shift[0] == pytest.approx(0.5, abs=0.1)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_covered_fiducial_on_a_hand_held_array_is_its_own_filter_minus_the_step(
+    seed: int,
+) -> None:
+    # Fiducial 2, rebuilt from the thin triangle 1-3-4 alone, is about 0.27 mm RMS off on
+    # these streams; its own shifted filter minus the step estimated over the cover,
+    # fused with the reconstruction, meets 0.15 mm.
+    sc = occlusion.generate(seed, fiducial=2, shift_mm=0.5, moving=True)
+    results = run(build_tracker(with_geometry(), "array", IDS), sc.raw_mm)
+    _, first, end = sc.events[0]
+    raised, cleared = covered_span(results, 1, first, end)
+    assert raised <= 25 and cleared <= 50
+    covered = np.array([r.position_mm[1] for r in results[first + raised : end]])
+    err = np.linalg.norm(covered - sc.truth_mm[first + raised : end, 1], axis=1)
+    assert np.sqrt((err**2).mean()) < 0.15
+    assert np.isfinite(covered).all()
+
+
+#: A regular tetrahedron of circumradius 200 mm: no fiducial has a long lever arm over
+#: the other three (reconstruction gain √tr K = 1.9 for each, 14 for the paper's fiducial 1).
+TETRAHEDRON_MM = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]) * 200.0 / np.sqrt(3)
+
+
+def test_occlusion_scenario_takes_another_geometry_and_keeps_its_default() -> None:
+    default = occlusion.generate(2, fiducial=3, moving=True)
+    explicit = occlusion.generate(2, fiducial=3, moving=True, geometry_mm=GEOMETRY)
+    np.testing.assert_array_equal(default.raw_mm, explicit.raw_mm)
+    tetra = occlusion.generate(2, fiducial=3, moving=True, geometry_mm=TETRAHEDRON_MM)
+    np.testing.assert_array_equal(tetra.geometry_mm, TETRAHEDRON_MM)
+    # Rigid: every frame's pairwise distances are the geometry's.
+    d = np.linalg.norm(tetra.truth_mm[:, :, None] - tetra.truth_mm[:, None, :], axis=3)
+    d0 = np.linalg.norm(TETRAHEDRON_MM[:, None] - TETRAHEDRON_MM[None, :], axis=2)
+    np.testing.assert_allclose(d, np.broadcast_to(d0, d.shape), atol=1e-9)
+
+
+def test_fiducial_1_of_a_tetrahedral_array_meets_the_target_hand_held() -> None:
+    fiducials = {i + 1: tuple(map(float, row)) for i, row in enumerate(TETRAHEDRON_MM)}
+    cfg = ServiceConfig(arrays=(ArrayConfig(name="array", fiducials=fiducials),))  # type: ignore[arg-type]
+    sc = occlusion.generate(0, fiducial=1, shift_mm=0.5, moving=True, geometry_mm=TETRAHEDRON_MM)
+    results = run(build_tracker(cfg, "array", IDS), sc.raw_mm)
+    _, first, end = sc.events[0]
+    raised, _ = covered_span(results, 0, first, end)
+    covered = np.array([r.position_mm[0] for r in results[first + raised : end]])
+    err = np.linalg.norm(covered - sc.truth_mm[first + raised : end, 0], axis=1)
+    assert np.sqrt((err**2).mean()) < 0.15

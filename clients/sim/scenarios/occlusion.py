@@ -17,8 +17,8 @@ from __future__ import annotations
 import numpy as np
 
 from .base import PAPER_NOISE_STD_MM, FloatArray, Scenario, measured
-from .motion import hand_held_truth
-from .paper import PAPER_FIDUCIALS_MM, PAPER_GEOMETRY_MM
+from .motion import hand_held_poses, hand_held_truth
+from .paper import PAPER_CENTRE_MM, PAPER_FIDUCIALS_MM, PAPER_GEOMETRY_MM
 
 
 def _unit(rng: np.random.Generator) -> FloatArray:
@@ -40,6 +40,7 @@ def generate(
     spike_mm: float = 4.0,
     moving: bool = False,
     hidden: bool = False,
+    geometry_mm: FloatArray | None = None,
 ) -> Scenario:
     """A stream with fiducial ``fiducial`` covered from ``start_s`` for ``cover_s`` seconds.
 
@@ -58,6 +59,10 @@ def generate(
         spike_mm: size of the one-frame spikes at placement and removal, mm (0 for none).
         moving: hand-held array instead of a still one.
         hidden: the fiducial is not seen at all during the span (instead of shifted).
+        geometry_mm: another array's four fiducials about its centre, (4, 3) mm, placed
+            at the paper's centre (still) or carried by the same hand (moving); None for
+            the paper's array. Drawn in the same order, so a seed gives the same
+            trajectory, step and noise whatever the geometry.
     """
     n_frames = max(1, round(duration_s * rate_hz))
     ids = np.arange(1, 5)
@@ -65,10 +70,25 @@ def generate(
         raise ValueError(f"fiducial must be one of {ids.tolist()}, got {fiducial}")
     row = int(fiducial) - 1
     rng = np.random.default_rng(seed)
-    if moving:
-        truth = hand_held_truth(rng, n_frames, rate_hz)
+    if geometry_mm is None:
+        geometry = PAPER_GEOMETRY_MM
+        if moving:
+            truth = hand_held_truth(rng, n_frames, rate_hz)
+        else:
+            truth = np.broadcast_to(PAPER_FIDUCIALS_MM, (n_frames, 4, 3)).copy()
     else:
-        truth = np.broadcast_to(PAPER_FIDUCIALS_MM, (n_frames, 4, 3)).copy()
+        geometry = np.asarray(geometry_mm, dtype=float)
+        if geometry.shape != (4, 3):
+            raise ValueError(f"geometry_mm must have shape (4, 3), got {geometry.shape}")
+        if moving:
+            r_max = float(np.linalg.norm(geometry, axis=1).max())
+            rotations, offsets = hand_held_poses(rng, n_frames, rate_hz, r_max)
+            truth = (
+                np.einsum("tij,nj->tni", rotations, geometry)
+                + (PAPER_CENTRE_MM + offsets)[:, None, :]
+            )
+        else:
+            truth = np.broadcast_to(geometry + PAPER_CENTRE_MM, (n_frames, 4, 3)).copy()
     step_dir = _unit(rng) if direction is None else np.asarray(direction, float)
     step_dir = step_dir / np.linalg.norm(step_dir)
     spikes = np.stack([_unit(rng), _unit(rng)]) * spike_mm
@@ -91,7 +111,7 @@ def generate(
         name="occlusion",
         rate_hz=rate_hz,
         fiducial_ids=ids,
-        geometry_mm=PAPER_GEOMETRY_MM,
+        geometry_mm=geometry,
         truth_mm=truth,
         raw_mm=raw,
         frame_sent=np.ones(n_frames, dtype=bool),
