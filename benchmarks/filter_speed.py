@@ -51,8 +51,9 @@ NOISE_STD_MM = np.sqrt(R_MM2)
 WARM_UP_FRAMES = 6000
 #: Agreement required between the bank and each baseline (relative to the scale).
 TOLERANCE = 1e-9
-#: Relative alternation of the frame interval for the general-step measurement.
-JITTER = 1e-6
+#: Relative alternation of the frame interval for the jittered measurement (within
+#: ``DT_JITTER_RTOL``: the bank keeps its frozen gain and moves the state by each interval).
+JITTER = 0.05
 
 
 def frame_stream(n: int, n_frames: int, seed: int) -> FloatArray:
@@ -134,11 +135,14 @@ def runners(bank: FilterBank, frames: FloatArray) -> tuple[dict[str, Runner], Ba
 
     The baselines start from ``bank``'s state; the bank itself is stepped in place. A
     copy of it (``bank, jittered dt``) is stepped with a frame interval that alternates
-    by ``JITTER`` (5 ns): a tracker whose timestamps jitter never lets the gain freeze,
-    so this is the bank's general step on every frame, the worst case for the daemon.
+    by ``JITTER`` (5 %, 250 µs), as a software-stamped tracker's would: it keeps the
+    frozen gain and first moves the state by the difference. Another copy
+    (``bank, general step``) has its first fiducial missing on every frame: the
+    general, masked step with two covariance groups, the bank's slowest path.
     """
     fp, tb = filterpy_filters(bank), textbook_filters(bank)
     jittered = copy.deepcopy(bank)
+    one_missing = copy.deepcopy(bank)
 
     def run_filterpy(first: int, count: int) -> None:
         for k in range(first, first + count):
@@ -162,14 +166,22 @@ def runners(bank: FilterBank, frames: FloatArray) -> tuple[dict[str, Runner], Ba
         step = jittered.step
         for k in range(first, first + count):
             step(frames[k], DT_S * (1.0 + JITTER * (k % 2)))
-        if jittered._steady is not None:
-            raise RuntimeError("the jittered bank froze its gain: it was meant not to")
+        if jittered._steady is None:
+            raise RuntimeError("the jittered bank lost its frozen gain: it was meant to keep it")
+
+    def run_one_missing(first: int, count: int) -> None:
+        step = one_missing.step
+        for k in range(first, first + count):
+            z = frames[k].copy()
+            z[0] = np.nan
+            step(z, DT_S)
 
     methods: dict[str, Runner] = {
         "filterpy": run_filterpy,
         "numpy 9×9": run_textbook,
         "bank": run_bank,
         "bank, jittered dt": run_jittered,
+        "bank, general step": run_one_missing,
     }
     return methods, Baselines(fp, tb)
 
@@ -277,21 +289,22 @@ def main(argv: list[str] | None = None) -> int:
     print(
         "| N | filterpy µs/fid | numpy 9×9 µs/fid | bank µs/fid | bank µs/frame "
         "| numpy 9×9 vs filterpy | bank vs filterpy | bank, jittered dt µs/frame "
-        "| jittered vs filterpy |"
+        "| jittered vs filterpy | bank, general step µs/frame | general vs filterpy |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     worst = 0.0
     for n in args.sizes:
         times, disagreement = bench_size(n, args.repeats, args.target_ms / 1e3, args.seed)
         worst = max(worst, disagreement)
-        fp, tb, bank, jit = (statistics.median(t) for t in times.values())
-        tb_ratio, bank_ratio, jit_ratio = (
+        fp, tb, bank, jit, general = (statistics.median(t) for t in times.values())
+        tb_ratio, bank_ratio, jit_ratio, general_ratio = (
             statistics.median(f / t for f, t in zip(times["filterpy"], times[name], strict=True))
-            for name in ("numpy 9×9", "bank", "bank, jittered dt")
+            for name in ("numpy 9×9", "bank", "bank, jittered dt", "bank, general step")
         )
         print(
             f"| {n} | {fp / n:.2f} | {tb / n:.2f} | {bank / n:.3f} | {bank:.2f} "
-            f"| {tb_ratio:.2f}× | {bank_ratio:.0f}× | {jit:.1f} | {jit_ratio:.0f}× |",
+            f"| {tb_ratio:.2f}× | {bank_ratio:.0f}× | {jit:.1f} | {jit_ratio:.0f}× "
+            f"| {general:.1f} | {general_ratio:.0f}× |",
             flush=True,
         )
     print(

@@ -24,7 +24,10 @@ Why it is fast, and still exactly the paper's filter:
    whole step, ``x_k = A x + K (z − H A x)`` for every fiducial and axis together with
    the innovation ``y`` and ``S⁻¹ y`` (for the NIS), is a single (N, 18) × (18, 18)
    product, until ``dt`` or the noise model changes, a fiducial is missed or a filter
-   restarts. In a long session at 200 fps that is almost every frame.
+   restarts. In a long session at 200 fps that is almost every frame. Before that,
+   while every filter shares one covariance, each step is the same single product with
+   its matrix built first, or replayed from the start path that banks of the same
+   configuration share (``fused.start_path``: an array entering the view, a restart).
 4. A tracker's timestamps jitter: consecutive intervals differ by microseconds (a
    software-stamped one, by tens or hundreds). An interval within ``DT_JITTER_RTOL`` of
    the one the covariance was last propagated with is the same camera interval, timed
@@ -44,19 +47,15 @@ from typing import NamedTuple, cast
 import numpy as np
 from numpy.typing import NDArray
 
+from .fused import MERGE_RTOL, WIDTH, Blocks, FusedStep, StartPath, start_path
 from .noise import ProcessNoise, transition_block
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.intp]
 
-#: Relative agreement at which two covariance groups are treated as one. Far below
-#: anything the measurements can resolve; it only bounds the bookkeeping.
-MERGE_RTOL = 1e-13
 
 _UNINITIALISED = -1
-#: Columns of the steady step's buffer: state (9), z (3), y (3), S⁻¹ y (3).
-_WIDTH = 18
 #: Distinct frame intervals whose (A, Q) blocks are kept.
 _BLOCK_CACHE_SIZE = 16
 #: Relative deviation from the reference frame interval below which an interval counts
@@ -130,7 +129,7 @@ class FilterBank:
         # S⁻¹ y (3)], so the steady step is one product whose result is the next buffer.
         # The slots after the state must be finite: NaN × 0 in the product would poison
         # every row.
-        self._w = np.zeros((n, _WIDTH))
+        self._w = np.zeros((n, WIDTH))
         self._w[:, :9] = np.nan
         self.group = np.full(n, _UNINITIALISED, dtype=np.intp)
         self.pg = np.empty((0, 3, 3, 3))
@@ -139,11 +138,18 @@ class FilterBank:
         self._q = np.zeros((3, 3))
         # The blocks of the last few distinct reference intervals (a dropped frame comes
         # and goes): building them costs more than a lookup.
-        self._blocks: dict[float, _Blocks] = {}
+        self._blocks: dict[float, Blocks] = {}
         self._all_live = n == 0
-        # The frozen gain, once the single covariance has converged.
-        self._steady: _FusedStep | None = None
-        # Read-only results shared by every fused step.
+        # The frozen step, once the single covariance has converged, and its std and S
+        # rows (read-only, handed out with every result).
+        self._steady: FusedStep | None = None
+        self._steady_rows = (np.empty((n, 3)), np.empty((n, 3)))
+        # The shared start path this bank follows (see ``fused``), and its step on it;
+        # ``_path_pending``: every filter started on the last frame, so the next step
+        # may join one.
+        self._path: StartPath | None = None
+        self._path_step = 0
+        self._path_pending = False
         self._all_true = np.broadcast_to(True, (n,))
         self._all_false = np.broadcast_to(False, (n,))
         self._ones = np.ones((n, 1))
@@ -154,6 +160,7 @@ class FilterBank:
         """Forget the filters of ``rows``; they restart at their next measurement."""
         self.x[rows] = np.nan
         self.group[rows] = _UNINITIALISED
+        self._path, self._path_pending = None, False
         self._compact_groups()
         self._after_regroup()
 
@@ -185,25 +192,14 @@ class FilterBank:
         frozen = self._steady
         if frozen is not None:
             # The common case: the gain has converged and stays.
-            result = self._step_fused(z_mm, frozen)
+            result = self._step_fused(z_mm, frozen, *self._steady_rows)
             if result is not None:
                 return result
         elif self._all_live and self.pg.shape[0] == 1:
             # One covariance for every filter, not yet converged: the same single
-            # product, with this step's gain built first.
-            p = self.pg[0]
-            fused = _FusedStep.out_of(p, self.r_mm2, self._blocks[self._dt_cached], self._ones)
-            result = self._step_fused(z_mm, fused)
+            # product, with this step's matrix built first (or replayed from the path).
+            result = self._step_one_group(z_mm)
             if result is not None:
-                self.pg = fused.p_next[None]
-                if _has_converged(p, fused.p_next):
-                    frozen = _FusedStep.out_of(
-                        fused.p_next, self.r_mm2, self._blocks[self._dt_cached], self._ones
-                    )
-                    # Handed out with every later result: nobody may write into them.
-                    frozen.std_rows.flags.writeable = False
-                    frozen.s_rows.flags.writeable = False
-                    self._steady = frozen
                 return result
         return self._step_general(z_mm)
 
@@ -234,10 +230,11 @@ class FilterBank:
         if dt_s not in self._blocks:
             if len(self._blocks) >= _BLOCK_CACHE_SIZE:
                 self._blocks.clear()
-            self._blocks[dt_s] = _Blocks.over(dt_s, self.noise)
+            self._blocks[dt_s] = Blocks.over(dt_s, self.noise)
         self._a, self._q = self._blocks[dt_s].a, self._blocks[dt_s].q
         self._dt_cached = dt_s
         self._steady = None
+        self._path = None  # a path is for one interval
 
     def _advance_state(self, a: FloatArray) -> None:
         """``x ← A x`` for every filter, ``a`` (3, 3); the covariance is not touched."""
@@ -248,9 +245,46 @@ class FilterBank:
 
     # -- one covariance for every filter: the step is a single product ----------------
 
-    def _step_fused(self, z_mm: FloatArray, fused: _FusedStep) -> StepResult | None:
+    def _step_one_group(self, z_mm: FloatArray) -> StepResult | None:
+        """The fused step of a single-group bank before its gain froze, or None."""
+        p = self.pg[0]
+        blocks = self._blocks[self._dt_cached]
+        if self._path_pending:
+            self._path_pending = False
+            self._path = start_path(
+                self.noise, self.r_mm2, self.p0.diagonal(), self._dt_cached, blocks
+            )
+            self._path_step = 0
+        path = self._path
+        fused = (
+            FusedStep.out_of(p, self.r_mm2, blocks)
+            if path is None
+            else path.step(self._path_step, p)
+        )
+        ones = self._ones
+        result = self._step_fused(z_mm, fused, ones * fused.std_mm, ones * fused.s_mm2)
+        if result is None:
+            return None
+        self.pg = fused.p_next[None]
+        self._path_step += 1
+        if fused.converged:
+            p_next = fused.p_next
+            frozen = (
+                FusedStep.out_of(p_next, self.r_mm2, blocks)
+                if path is None
+                else path.frozen(p_next)
+            )
+            std_rows, s_rows = ones * frozen.std_mm, ones * frozen.s_mm2
+            # Handed out with every later result: nobody may write into them.
+            std_rows.flags.writeable = s_rows.flags.writeable = False
+            self._steady, self._steady_rows = frozen, (std_rows, s_rows)
+        return result
+
+    def _step_fused(
+        self, z_mm: FloatArray, fused: FusedStep, std_rows: FloatArray, s_rows: FloatArray
+    ) -> StepResult | None:
         """The step of every filter by one fused matrix, or None (the state unchanged)
-        if a fiducial was not seen."""
+        if a fiducial was not seen. ``std_rows`` and ``s_rows`` (N, 3) are the result's."""
         # ``ndarray.dot`` rather than ``@``: for these tiny operands the call overhead
         # dominates, and ``dot`` reaches BLAS with about half of it (measured).
         # Any non-finite coordinate (not seen) makes the sum non-finite: the general step
@@ -274,9 +308,9 @@ class FilterBank:
         return StepResult(
             out[:, 0:9:3],  # position_mm
             out[:, 1:9:3],  # velocity_mm_s
-            fused.std_rows,  # std_mm
+            std_rows,  # std_mm
             y,  # innovation_mm
-            fused.s_rows,  # innovation_var_mm2
+            s_rows,  # innovation_var_mm2
             nis,
             self._all_true,  # updated
             self._all_false,  # initialised
@@ -285,6 +319,8 @@ class FilterBank:
     # -- any other step: missing fiducials, restarts, several covariance groups ----------
 
     def _step_general(self, z_mm: FloatArray) -> StepResult:
+        # Off any start path: its covariances no longer follow it.
+        self._path = None
         n, a, q = self.n, self._a, self._q
         # The last steady result handed out views of this buffer; updating it in place
         # would rewrite that result under its holder's feet.
@@ -322,6 +358,8 @@ class FilterBank:
             innovation, s_rows, updated, started = self._update_masked(
                 z_mm, seen, k_g, s_g, pg_post, pg_prior
             )
+            # Every filter started on this frame: the next steps may follow a start path.
+            self._path_pending = bool(started.all())
         # NIS = yᵀ S⁻¹ y  (S diagonal across axes; NaN where not updated)
         nis = _row_dot(innovation, innovation / s_rows)
 
@@ -460,79 +498,3 @@ class FilterBank:
         self._all_live = bool((self.group != _UNINITIALISED).all())
         if not self._all_live or self.pg.shape[0] != 1:
             self._steady = None
-
-
-def _has_converged(p_before: FloatArray, p_after: FloatArray) -> bool:
-    """Whether one step moved the per-axis covariance (3, 3, 3) by < ``MERGE_RTOL``."""
-    return bool(np.abs(p_after - p_before).max() <= MERGE_RTOL * np.abs(p_after).max())
-
-
-# Where the per-axis parts sit in the fused matrix, as flat indices: the state block of
-# axis ``i`` is rows and columns 3i..3i+2, its measurement row is 9 + i.
-_AXIS = np.arange(3)[:, None, None]
-_STATE_BLOCKS = (
-    (3 * _AXIS + np.arange(3)[None, :, None]) * _WIDTH + 3 * _AXIS + np.arange(3)[None, None, :]
-).ravel()
-_GAIN_ROWS = (
-    (9 + np.arange(3)[:, None]) * _WIDTH + 3 * np.arange(3)[:, None] + np.arange(3)
-).ravel()
-
-
-class _Blocks(NamedTuple):
-    """What one reference interval fixes: ``A`` and ``Q`` per axis (3, 3), and the
-    parts of the fused step matrix that do not depend on the gain (18, 18)."""
-
-    a: FloatArray
-    q: FloatArray
-    template: FloatArray
-
-    @staticmethod
-    def over(dt_s: float, noise: ProcessNoise) -> _Blocks:
-        a = transition_block(dt_s)
-        template = np.zeros((_WIDTH, _WIDTH))
-        for axis in range(3):
-            block = slice(3 * axis, 3 * axis + 3)
-            # x⁻ = A x, transposed because the state is a row vector here
-            template[block, block] = a.T
-            # y = z − H A x
-            template[block, 12 + axis] = -a[0]
-            template[9 + axis, 12 + axis] = 1.0
-        return _Blocks(a, noise.q_block(dt_s), template)
-
-
-class _FusedStep(NamedTuple):
-    """One step of a single-covariance bank as one (18, 18) product.
-
-    ``[x | z | · | ·] · g = [x_k | 0 | y | S⁻¹ y]`` row by row. ``p_next`` is the
-    posterior covariance after the step, (3, 3, 3); ``std_rows`` and ``s_rows`` are the
-    (N, 3) position std (mm) and innovation variance (mm²) handed out as results.
-    """
-
-    g: FloatArray
-    p_next: FloatArray
-    std_rows: FloatArray
-    s_rows: FloatArray
-
-    @staticmethod
-    def out_of(p: FloatArray, r_mm2: FloatArray, blocks: _Blocks, ones: FloatArray) -> _FusedStep:
-        """The step out of the per-axis posterior ``p`` (3, 3, 3); ``ones`` is (N, 1)."""
-        a = blocks.a
-        # P⁻ = A P Aᵀ + Q
-        p_prior = np.matmul(np.matmul(a, p), a.T) + blocks.q
-        # S = H P⁻ Hᵀ + R   (scalar per axis)
-        s = p_prior[:, 0, 0] + r_mm2
-        # K = P⁻ Hᵀ S⁻¹    (a 3-vector per axis)
-        k = p_prior[:, :, 0] / s[:, None]
-        # P = (I − K H) P⁻ = P⁻ − K (H P⁻)
-        p_next = p_prior - k[:, :, None] * p_prior[:, None, 0, :]
-        g = blocks.template.copy()
-        flat = g.reshape(-1)  # a view: the copy is contiguous
-        # x_k = (I − K H) A x + K z: the state block is Aᵀ − (H A)ᵀ Kᵀ per axis
-        flat[_STATE_BLOCKS] = (a.T - a[0][None, :, None] * k[:, None, :]).ravel()
-        flat[_GAIN_ROWS] = k.ravel()
-        # S⁻¹ y beside y
-        g[:, 15:] = blocks.template[:, 12:15] / s
-        # (N, 1) × (3,): fresh (N, 3) rows, cheaper than a broadcast view to build
-        return _FusedStep(
-            g=g, p_next=p_next, std_rows=ones * np.sqrt(p_next[:, 0, 0]), s_rows=ones * s
-        )

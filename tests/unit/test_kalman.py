@@ -100,9 +100,9 @@ class PathCounter:
             self.left_steady += was_steady and bank._steady is None
             return result
 
-        def counted_fused(z: FloatArray, step: object) -> object:
+        def counted_fused(z: FloatArray, step: object, *rows: object) -> object:
             frozen = step is bank._steady
-            result = fused(z, step)  # type: ignore[arg-type]
+            result = fused(z, step, *rows)  # type: ignore[arg-type]
             self.steady_steps += frozen and result is not None
             return result
 

@@ -1,0 +1,179 @@
+"""A bank step as one matrix product, and the covariance path that banks share.
+
+When every filter of a ``FilterBank`` has the same covariance (one group, every
+fiducial seen), a whole step of ``N`` fiducials, ``x_k = A x + K (z − H A x)`` with the
+innovation ``y`` and ``S⁻¹ y`` beside it, is a single (N, 18) × (18, 18) product. This
+module builds that (18, 18) matrix (``FusedStep``) out of a posterior covariance.
+
+The covariance never depends on the measured values, only on ``Q``, ``R``, ``P0``, the
+frame interval and which frames updated. So the path ``P₀ = P0, P₁, P₂, …`` of filters
+that all started on one frame and then updated on every frame at one interval is the
+same for every bank with that configuration: every array that enters the camera's view
+whole, every stream that restarts, and the still model of the motion-adaptive filter
+each time it is restarted. ``start_path`` memoises it (``StartPath``): the first bank
+to reach step ``j`` builds it, later ones replay it, bit for bit the same numbers. With
+the paper's ``Q`` that path is ~4000 steps (20 s at 200 fps) before the gain freezes.
+
+Row-vector layout of one fiducial in the bank's buffer, 18 columns: the state
+``[p, v, a]`` of x, y, z (9), this frame's ``z`` (3), ``y`` (3), ``S⁻¹ y`` (3).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .noise import ProcessNoise, transition_block
+
+FloatArray = NDArray[np.float64]
+
+#: Relative agreement at which a covariance has converged (one step moves it by less),
+#: and at which two covariance groups are treated as one. Far below anything the
+#: measurements can resolve; it only bounds the bookkeeping.
+MERGE_RTOL = 1e-13
+
+#: Columns of a bank's buffer: state (9), z (3), y (3), S⁻¹ y (3).
+WIDTH = 18
+
+#: Longest start path kept (steps); beyond it, banks build their own steps. The paper's
+#: Q converges in ~4000 steps at 200 fps; 12 000 is a minute at 200 fps.
+MAX_PATH_STEPS = 12_000
+#: Distinct configurations whose start paths are kept (each path is ~3 KB per step).
+_MAX_PATHS = 8
+
+# Where the per-axis parts sit in the fused matrix, as flat indices: the state block of
+# axis ``i`` is rows and columns 3i..3i+2, its measurement row is 9 + i.
+_AXIS = np.arange(3)[:, None, None]
+_STATE_BLOCKS = (
+    (3 * _AXIS + np.arange(3)[None, :, None]) * WIDTH + 3 * _AXIS + np.arange(3)[None, None, :]
+).ravel()
+_GAIN_ROWS = (
+    (9 + np.arange(3)[:, None]) * WIDTH + 3 * np.arange(3)[:, None] + np.arange(3)
+).ravel()
+
+
+def has_converged(p_before: FloatArray, p_after: FloatArray) -> bool:
+    """Whether one step moved the per-axis covariance (3, 3, 3) by < ``MERGE_RTOL``."""
+    return bool(np.abs(p_after - p_before).max() <= MERGE_RTOL * np.abs(p_after).max())
+
+
+class Blocks(NamedTuple):
+    """What one reference interval fixes: ``A`` and ``Q`` per axis (3, 3), and the
+    parts of the fused step matrix that do not depend on the gain (18, 18)."""
+
+    a: FloatArray
+    q: FloatArray
+    template: FloatArray
+
+    @staticmethod
+    def over(dt_s: float, noise: ProcessNoise) -> Blocks:
+        """The blocks of a step of ``dt_s`` seconds under ``noise``."""
+        a = transition_block(dt_s)
+        template = np.zeros((WIDTH, WIDTH))
+        for axis in range(3):
+            block = slice(3 * axis, 3 * axis + 3)
+            # x⁻ = A x, transposed because the state is a row vector here
+            template[block, block] = a.T
+            # y = z − H A x
+            template[block, 12 + axis] = -a[0]
+            template[9 + axis, 12 + axis] = 1.0
+        return Blocks(a, noise.q_block(dt_s), template)
+
+
+class FusedStep(NamedTuple):
+    """One step of a single-covariance bank, out of one posterior covariance.
+
+    Attributes:
+        g: ``[x | z | · | ·] · g = [x_k | 0 | y | S⁻¹ y]`` row by row, (18, 18).
+        p_next: the posterior covariance after the step, per axis, (3, 3, 3).
+        std_mm: position std after the step per axis, (3,), mm.
+        s_mm2: the step's innovation variance per axis, (3,), mm².
+        converged: the step moved the covariance by less than ``MERGE_RTOL``.
+    """
+
+    g: FloatArray
+    p_next: FloatArray
+    std_mm: FloatArray
+    s_mm2: FloatArray
+    converged: bool
+
+    @staticmethod
+    def out_of(p: FloatArray, r_mm2: FloatArray, blocks: Blocks) -> FusedStep:
+        """The step out of the per-axis posterior ``p`` (3, 3, 3); ``r_mm2`` is (3,)."""
+        a = blocks.a
+        # P⁻ = A P Aᵀ + Q
+        p_prior = np.matmul(np.matmul(a, p), a.T) + blocks.q
+        # S = H P⁻ Hᵀ + R   (scalar per axis)
+        s = p_prior[:, 0, 0] + r_mm2
+        # K = P⁻ Hᵀ S⁻¹    (a 3-vector per axis)
+        k = p_prior[:, :, 0] / s[:, None]
+        # P = (I − K H) P⁻ = P⁻ − K (H P⁻)
+        p_next = p_prior - k[:, :, None] * p_prior[:, None, 0, :]
+        g = blocks.template.copy()
+        flat = g.reshape(-1)  # a view: the copy is contiguous
+        # x_k = (I − K H) A x + K z: the state block is Aᵀ − (H A)ᵀ Kᵀ per axis
+        flat[_STATE_BLOCKS] = (a.T - a[0][None, :, None] * k[:, None, :]).ravel()
+        flat[_GAIN_ROWS] = k.ravel()
+        # S⁻¹ y beside y
+        g[:, 15:] = blocks.template[:, 12:15] / s
+        return FusedStep(g, p_next, np.sqrt(p_next[:, 0, 0]), s, has_converged(p, p_next))
+
+
+class StartPath:
+    """The shared covariance path of banks whose filters all started on one frame.
+
+    ``step(j, p)`` is the step out of ``P_j`` (``P_0`` = the configured ``P0``): built
+    from ``p`` (the caller's own ``P_j``, equal to the path's) by the first bank to get
+    there, replayed to the others. ``frozen`` is the step every bank keeps once the path
+    has converged. Safe to share between threads: entries are only ever added, with
+    ``dict.setdefault`` (atomic), so two banks racing to build step ``j`` both get the
+    one that was stored first, and the two are equal anyway.
+    """
+
+    def __init__(self, r_mm2: FloatArray, blocks: Blocks) -> None:
+        self._r_mm2 = r_mm2
+        self._blocks = blocks
+        self._steps: dict[int, FusedStep] = {}
+        self._frozen: dict[int, FusedStep] = {}
+
+    def step(self, j: int, p: FloatArray) -> FusedStep:
+        """The step out of ``P_j``; ``p`` is ``P_j`` per axis (3, 3, 3)."""
+        found = self._steps.get(j)
+        if found is not None:
+            return found
+        built = FusedStep.out_of(p, self._r_mm2, self._blocks)
+        if j >= MAX_PATH_STEPS:
+            return built
+        return self._steps.setdefault(j, built)
+
+    def frozen(self, p: FloatArray) -> FusedStep:
+        """The step of every frame after convergence, out of the converged ``p``."""
+        found = self._frozen.get(0)
+        if found is not None:
+            return found
+        return self._frozen.setdefault(0, FusedStep.out_of(p, self._r_mm2, self._blocks))
+
+
+_paths: dict[tuple[object, ...], StartPath] = {}
+
+
+def start_path(
+    noise: ProcessNoise, r_mm2: FloatArray, p0_diag: FloatArray, dt_s: float, blocks: Blocks
+) -> StartPath | None:
+    """The start path of ``(noise, R, P0, dt)`` (``blocks`` are those of ``dt_s``).
+
+    None for a noise model that cannot be a dictionary key (the bank then builds every
+    step itself).
+    """
+    key = (noise, tuple(r_mm2.tolist()), tuple(p0_diag.tolist()), dt_s)
+    try:
+        path = _paths.get(key)
+    except TypeError:
+        return None
+    if path is None:
+        if len(_paths) >= _MAX_PATHS:
+            _paths.clear()  # banks that hold a path keep it; new ones start afresh
+        path = _paths.setdefault(key, StartPath(r_mm2, blocks))
+    return path

@@ -1,0 +1,88 @@
+"""The fused single-product step and the start path that banks share."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from kf_service.core import FilterBank, PaperNoise, WhiteJerkNoise
+from kf_service.core.fused import Blocks, FusedStep, start_path
+from kf_service.core.textbook import TextbookFilter
+
+FloatArray = NDArray[np.float64]
+
+R_MM2 = (0.15**2, 0.15**2, 0.21**2)
+DT_S = 0.005
+
+
+def still_frames(seed: int, n: int, n_frames: int) -> FloatArray:
+    rng = np.random.default_rng(seed)
+    where = rng.uniform(-100.0, 100.0, size=(n, 3)) + np.array([0.0, 0.0, 1200.0])
+    z: FloatArray = where + rng.normal(size=(n_frames, n, 3)) * np.sqrt(R_MM2)
+    return z
+
+
+def test_fused_step_is_one_textbook_step() -> None:
+    rng = np.random.default_rng(0)
+    noise = WhiteJerkNoise(1e5)
+    textbook = TextbookFilter(noise, R_MM2, (1.0, 10.0, 100.0))
+    z0, z1 = rng.normal(size=3), rng.normal(size=3)
+    textbook.step(z0, DT_S)
+    assert textbook.x is not None and textbook.P is not None
+    p = np.stack([textbook.P[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(3)])
+    fused = FusedStep.out_of(p, np.array(R_MM2), Blocks.over(DT_S, noise))
+    row = np.concatenate([textbook.x, z1, np.zeros(6)])
+    out = row @ fused.g
+    textbook.step(z1, DT_S)
+    np.testing.assert_allclose(out[:9], textbook.x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(out[12:15], textbook.y, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(out[12:15] @ out[15:18], textbook.nis, rtol=1e-12)
+    np.testing.assert_allclose(fused.std_mm, textbook.std_mm, rtol=1e-12)
+    np.testing.assert_allclose(fused.s_mm2, np.diag(textbook.S), rtol=1e-12)
+
+
+def test_a_second_bank_replays_the_start_path_and_is_still_the_textbook_filter() -> None:
+    # A q no other test uses, so that the path starts empty here.
+    noise = PaperNoise(3.7e-6)
+    first = FilterBank(4, noise, R_MM2)
+    for z in still_frames(1, 4, 600):
+        first.step(z, DT_S)
+    path = first._path
+    assert path is not None and len(path._steps) == 599  # every step after the start
+    second = FilterBank(3, noise, R_MM2)
+    textbook = [TextbookFilter(noise, R_MM2, (1.0, 1.0, 1.0)) for _ in range(3)]
+    worst = 0.0
+    for z in still_frames(2, 3, 400):
+        result = second.step(z, DT_S)
+        for i, filt in enumerate(textbook):
+            filt.step(z[i], DT_S)
+            worst = max(worst, float(np.abs(result.position_mm[i] - filt.position_mm).max()))
+            np.testing.assert_allclose(result.std_mm[i], filt.std_mm, rtol=1e-12)
+    assert second._path is path and len(path._steps) == 599  # replayed, nothing built
+    assert worst < 1e-9
+
+
+def test_a_bank_leaves_the_path_when_a_fiducial_is_missed_and_rejoins_after_a_restart() -> None:
+    noise = PaperNoise(4.1e-6)
+    bank = FilterBank(3, noise, R_MM2)
+    z = still_frames(3, 3, 300)
+    for frame in z[:100]:
+        bank.step(frame, DT_S)
+    assert bank._path is not None
+    missing = z[100].copy()
+    missing[1] = np.nan
+    bank.step(missing, DT_S)
+    assert bank._path is None
+    for frame in z[101:150]:
+        bank.step(frame, DT_S)
+    assert bank._path is None  # its covariance groups no longer follow any start
+    bank.reset(np.array([True, False, False]))
+    bank.step(z[150], DT_S)
+    bank.step(z[151], DT_S)
+    assert bank._path is None  # one filter restarted: not a start of the whole bank
+    bank.reset(np.ones(3, dtype=bool))
+    bank.step(z[152], DT_S)
+    bank.step(z[153], DT_S)
+    assert bank._path is start_path(
+        noise, bank.r_mm2, bank.p0.diagonal(), DT_S, Blocks.over(DT_S, noise)
+    )
