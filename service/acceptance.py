@@ -65,14 +65,25 @@ def check_frame(frame: RawFrame) -> tuple[list[int], FloatArray, BoolArray]:
     ids = [f.id for f in frame.fiducials]
     if len(set(ids)) != len(ids):
         raise FrameRejectedError("invalid", f"duplicate fiducial ids in {ids}")
-    # One conversion for the whole frame; unseen rows become NaN rows.
-    z_mm = np.array([_NOT_SEEN if f.xyz is None else f.xyz for f in frame.fiducials])
-    seen = np.array([f.xyz is not None for f in frame.fiducials])
-    # "not <=" rather than ">": NaN and ±inf fail it, as they must
-    out_of_range = ~(np.abs(z_mm) <= MAX_ABS_COORD_MM) & seen[:, None]
-    if out_of_range.any():
-        bad = [i for i, row in zip(ids, out_of_range.any(axis=1), strict=True) if row]
+    # Plain floats for a handful of rows: cheaper than the numpy calls they replace.
+    limit = MAX_ABS_COORD_MM
+    rows: list[tuple[float, float, float]] = []
+    seen: list[bool] = []
+    bad: list[int] = []
+    for fiducial in frame.fiducials:
+        xyz = fiducial.xyz
+        if xyz is None:
+            rows.append(_NOT_SEEN)
+            seen.append(False)
+            continue
+        x, y, z = xyz
+        # Chained "<=" rather than ">": NaN and ±inf fail it, as they must.
+        if not (-limit <= x <= limit and -limit <= y <= limit and -limit <= z <= limit):
+            bad.append(fiducial.id)
+        rows.append(xyz)
+        seen.append(True)
+    if bad:
         raise FrameRejectedError(
             "invalid", f"fiducials {bad}: coordinate non-finite or beyond ±10 m"
         )
-    return ids, z_mm, seen
+    return ids, np.array(rows), np.array(seen)

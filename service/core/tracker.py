@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from .adaptive import MotionAdaptiveFilter, Predictor, SwitchSettings
 from .array_judge import ArrayJudge, FrameInputs, GeometrySettings, PoseEstimate
-from .kalman import FilterBank
+from .kalman import FilterBank, StepResult
 from .noise import ProcessNoise
 from .occlusion import gate_rows
 from .status import COASTING, INIT, LOST, REJECTED, TRACKING, FiducialStatus
@@ -132,13 +132,22 @@ class ArrayTracker:
         # Per-fiducial counters as plain lists: at N = 4, list arithmetic costs less than
         # the numpy calls it replaces, and they are read back one row at a time.
         self._over_run = [0] * n
-        # Frames since each filter (re)started. A young filter (v = 0 after a restart)
-        # lags a moving array: it is not gated, and with geometry it is reconstructed
-        # rather than trusted until it has run ``clear_window`` frames.
-        self._age = [0] * n
-        # Consecutive frames without a measurement used: a coasting filter drifts, so
-        # after ``COAST_TRUST_FRAMES`` it leaves the pose fit and is reconstructed.
-        self._unseen = [0] * n
+        self._any_over = False
+        # Frames stepped so far, and per fiducial the last frame its filter was not
+        # live and the last frame it used a measurement: so that the usual frame
+        # (every filter live and updated) needs no per-fiducial bookkeeping.
+        # ``frame − born`` is the age of a filter (frames since it restarted): a young
+        # filter (v = 0 after a restart) lags a moving array, so it is not gated, and
+        # with geometry it is reconstructed rather than trusted until it has run
+        # ``clear_window`` frames. ``frame − last_used`` counts frames without a
+        # measurement: a coasting filter drifts, so after ``COAST_TRUST_FRAMES`` it
+        # leaves the pose fit and is reconstructed.
+        self._frame = 0
+        self._born = [0] * n
+        self._last_used = [0] * n
+        self._no_rows = [False] * n  # never written: the usual "rejected"
+        self._all_tracking = np.full(n, TRACKING, dtype=np.int8)
+        self._all_tracking.flags.writeable = False
         self.geometry = geometry
         self.judge = ArrayJudge(n, geometry, self.r_mm2) if geometry is not None else None
 
@@ -153,7 +162,7 @@ class ArrayTracker:
             self.bank.reset(rows)
         for row in np.flatnonzero(rows).tolist():
             self._over_run[row] = 0
-            self._age[row] = 0
+            self._born[row] = self._frame
         if self.judge is not None:
             self.judge.drop(rows)
 
@@ -161,51 +170,33 @@ class ArrayTracker:
         """Track one frame: ``z_mm`` (N, 3) mm with NaN rows for unseen fiducials."""
         measured_mm = z_mm
         n = self.n
-        rejected = [False] * n
+        self._frame = frame = self._frame + 1
+        rejected = self._no_rows
         if self.gate is not None:
             gate = self.gate
             prior = self._prior(self._output_bank(), dt_s)
             y = z_mm - prior.position_mm
             nis_pred: list[float] = (y * y / prior.var_mm2).sum(axis=1).tolist()
-            rejected = gate_rows(nis_pred, gate.nis_gate, self._over_run, gate.max_consecutive)
-            young, age = gate.young_frames, self._age
-            rejected = [hit and age[i] >= young for i, hit in enumerate(rejected)]
             level = gate.nis_gate
-            self._over_run = [
-                run + 1 if level < value < math.inf else 0
-                for value, run in zip(nis_pred, self._over_run, strict=True)
-            ]
-            if any(rejected):
-                z_mm = z_mm.copy()
-                z_mm[np.array(rejected)] = np.nan
+            # The usual frame: every prediction within the gate (a NaN fails too).
+            if self._any_over or not all(value <= level for value in nis_pred):
+                rejected = self._gate(nis_pred, gate, frame)
+                if any(rejected):
+                    z_mm = z_mm.copy()
+                    z_mm[np.array(rejected)] = np.nan
         if self.adaptive is not None:
             result = self.adaptive.step(z_mm, dt_s)
-            live = self.adaptive.output_bank.initialised
+            output = self.adaptive.output_bank
         else:
             result = self.bank.step(z_mm, dt_s)
-            live = self.bank.initialised
-        live_rows: list[bool] = live.tolist()
-        updated: list[bool] = result.updated.tolist()
-        started: list[bool] = result.initialised.tolist()
-        # The precedence of the codes: lost, then rejected, then init, then updated.
-        status = np.array(
-            [
-                LOST
-                if not live_rows[i]
-                else REJECTED
-                if rejected[i]
-                else INIT
-                if started[i]
-                else TRACKING
-                if updated[i]
-                else COASTING
-                for i in range(n)
-            ],
-            dtype=np.int8,
-        )
+            output = self.bank
+        if rejected is self._no_rows and result.updated.all():
+            # Every filter live and updated: TRACKING throughout, nothing coasts.
+            status = self._all_tracking
+            self._last_used = [frame] * n
+        else:
+            status = self._status_slow(output, result, rejected, frame)
         moving = self.adaptive is not None and self.adaptive.moving
-        self._age = [a + 1 if alive else 0 for a, alive in zip(self._age, live_rows, strict=True)]
-        self._unseen = [0 if used else u + 1 for u, used in zip(self._unseen, updated, strict=True)]
         if self.judge is None:
             return TrackResult(
                 position_mm=result.position_mm,
@@ -222,11 +213,11 @@ class ArrayTracker:
                 dt_s,
                 result,
                 status,
-                live,
+                output.initialised,
                 moving,
                 still_run,
-                np.array(self._age, dtype=np.int64),
-                np.array(self._unseen, dtype=np.int64),
+                np.array([frame - born for born in self._born], dtype=np.int64),
+                np.array([frame - used for used in self._last_used], dtype=np.int64),
                 measured_mm,
             )
         )
@@ -243,6 +234,51 @@ class ArrayTracker:
             pose=verdict.pose,
             geometry_alarm=verdict.geometry_alarm,
             moving=moving,
+        )
+
+    def _gate(self, nis_pred: list[float], gate: GateSettings, frame: int) -> list[bool]:
+        """The spike gate's verdict per fiducial, and its consecutive-over counters."""
+        rejected = gate_rows(nis_pred, gate.nis_gate, self._over_run, gate.max_consecutive)
+        # A young filter's prediction cannot be trusted: not gated (its age is that of
+        # the previous frame, before this one's bookkeeping).
+        young, born = gate.young_frames, self._born
+        rejected = [hit and frame - 1 - born[i] >= young for i, hit in enumerate(rejected)]
+        level = gate.nis_gate
+        self._over_run = [
+            run + 1 if level < value < math.inf else 0
+            for value, run in zip(nis_pred, self._over_run, strict=True)
+        ]
+        self._any_over = any(self._over_run)
+        return rejected
+
+    def _status_slow(
+        self, output: FilterBank, result: StepResult, rejected: list[bool], frame: int
+    ) -> NDArray[np.int8]:
+        """Status codes when some filter is not simply tracking; updates ages and
+        unseen counts."""
+        live_rows: list[bool] = output.initialised.tolist()
+        updated: list[bool] = result.updated.tolist()
+        started: list[bool] = result.initialised.tolist()
+        for i in range(self.n):
+            if not live_rows[i]:
+                self._born[i] = frame
+            if updated[i]:
+                self._last_used[i] = frame
+        # The precedence of the codes: lost, then rejected, then init, then updated.
+        return np.array(
+            [
+                LOST
+                if not live_rows[i]
+                else REJECTED
+                if rejected[i]
+                else INIT
+                if started[i]
+                else TRACKING
+                if updated[i]
+                else COASTING
+                for i in range(self.n)
+            ],
+            dtype=np.int8,
         )
 
     # -- geometry: occlusion, pose, reconstruction ----------------------------------------
