@@ -5,8 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from kf_clients.sim.scenarios.paper import PAPER_GEOMETRY_MM
+from kf_service.core import geometry
 from kf_service.core.geometry import (
+    SMALL_FIT_ROWS,
     DeletionTest,
+    RigidFit,
     RigidFitter,
     leave_one_out_residuals,
     map_geometry,
@@ -126,3 +130,162 @@ def test_deletion_test_names_an_in_plane_shift_and_ties_along_the_normal() -> No
     np.testing.assert_allclose(d[1:], d[1], rtol=1e-3)
     assert d[1] > 0.01
     assert d[0] < 1e-4
+
+
+# --- The quaternion (QCP) fast path against the SVD it replaces -------------------------
+
+#: Agreement asked of the fast path with the SVD, on every result (mm or unitless).
+AGREE = 1e-10
+
+
+def svd_fit(g: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The reference Kabsch fit by SVD, written out here: (R, t, residual, FRE)."""
+    g_mean, p_mean = g.mean(axis=0), p.mean(axis=0)
+    u, _, vt = np.linalg.svd((g - g_mean).T @ (p - p_mean))
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+    rotation = vt.T @ d @ u.T
+    translation = p_mean - rotation @ g_mean
+    residual = p - (g @ rotation.T + translation)
+    return rotation, translation, residual, float(np.sqrt((residual**2).sum() / len(g)))
+
+
+def assert_agrees(fit: RigidFit | None, g: np.ndarray, p: np.ndarray) -> None:
+    assert fit is not None
+    rotation, translation, residual, fre = svd_fit(g, p)
+    np.testing.assert_allclose(fit.rotation, rotation, rtol=0, atol=AGREE)
+    np.testing.assert_allclose(fit.translation_mm, translation, rtol=0, atol=AGREE)
+    np.testing.assert_allclose(fit.residual_mm, residual, rtol=0, atol=AGREE)
+    assert abs(fit.fre_mm - fre) <= AGREE
+    assert fit.rotation.shape == (3, 3) and fit.translation_mm.shape == (3,)
+    assert fit.residual_mm.shape == (len(g), 3)
+    assert np.linalg.det(fit.rotation) == pytest.approx(1.0, abs=1e-12)
+
+
+def small_fit(g: np.ndarray, p: np.ndarray) -> RigidFit | None:
+    """``_fit_small`` alone: None where it declines and the SVD would answer."""
+    g_mean = g.mean(axis=0)
+    return geometry._fit_small(geometry._SmallGeometry.of(g - g_mean, g_mean), p.tolist())
+
+
+def random_case(rng: np.random.Generator, g: np.ndarray) -> np.ndarray:
+    """``g`` under a uniformly random rotation, a translation up to a metre or two, and
+    noise from 1e-4 mm to 3 mm per axis (so from near-exact fits to very poor ones)."""
+    noise = 10.0 ** rng.uniform(-4.0, 0.5)
+    translation = rng.normal(size=3) * 1000.0
+    return g @ random_rotation(rng).T + translation + rng.normal(size=g.shape) * noise
+
+
+def test_fast_fit_agrees_with_the_svd_on_the_papers_coplanar_array() -> None:
+    rng = np.random.default_rng(11)
+    g = PAPER_GEOMETRY_MM
+    every = np.ones(4, dtype=bool)
+    fitter = RigidFitter(g)
+    subsets = [every] + [np.arange(4) != k for k in range(4)]
+    for _ in range(150):
+        p = random_case(rng, g)
+        for mask in subsets:
+            # The fast path must answer here (the paper's array is well conditioned),
+            # or the comparison below would only test the SVD against itself.
+            assert small_fit(g[mask], p[mask]) is not None
+            assert_agrees(fitter.fit(p, mask), g[mask], p[mask])
+        assert_agrees(rigid_fit(g, p), g, p)
+
+
+@pytest.mark.parametrize("m", [3, 4, 5, 6, 8])
+def test_fast_fit_agrees_with_the_svd_on_random_arrays(m: int) -> None:
+    rng = np.random.default_rng(100 + m)
+    answered = 0
+    for _ in range(200):
+        # Arrays from round to flat (a thin third axis) to needle-like, and off their
+        # own origin, so that the rotation's error shows in the translation too.
+        g = rng.normal(size=(m, 3)) * rng.uniform(5.0, 150.0, size=3) + rng.normal(size=3) * 100
+        p = random_case(rng, g)
+        answered += small_fit(g, p) is not None
+        assert_agrees(RigidFitter(g).fit(p, np.ones(m, dtype=bool)), g, p)
+        assert_agrees(rigid_fit(g, p), g, p)
+    assert answered > 170  # the SVD fallback is for the ill-posed few
+
+
+def test_half_turns_and_exact_fits_take_the_other_quaternion_columns() -> None:
+    # A rotation by π has a zero scalar part: the first adjugate column vanishes.
+    g = PAPER_GEOMETRY_MM
+    for axis in (np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]), np.ones(3) / np.sqrt(3)):
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        half_turn = np.eye(3) + 2.0 * k @ k  # Rodrigues at θ = π
+        p = g @ half_turn.T + np.array([5.0, -3.0, 1200.0])
+        fit = small_fit(g, p)
+        assert fit is not None
+        np.testing.assert_allclose(fit.rotation, half_turn, atol=1e-12)
+        assert fit.fre_mm < 1e-9
+        assert_agrees(fit, g, p)
+
+
+def test_mirrored_noisy_sets_get_the_best_proper_rotation() -> None:
+    rng = np.random.default_rng(21)
+    for m in (4, 5, 6):
+        for _ in range(100):
+            g = rng.normal(size=(m, 3)) * 50.0
+            mirror = np.diag([1.0, 1.0, -1.0])
+            p = g @ mirror @ random_rotation(rng).T + rng.normal(size=(m, 3)) * 0.2
+            fit = RigidFitter(g).fit(p, np.ones(m, dtype=bool))
+            assert_agrees(fit, g, p)
+
+
+def test_the_fast_path_declines_where_the_rotation_is_ill_determined() -> None:
+    # A reflection with H's two smallest singular values equal: the best proper rotation
+    # is not unique (λ₁ = λ₂ = s₁: a half turn about any axis in the y-z plane will do).
+    g = np.vstack([np.eye(3) * [40.0, 20.0, 20.0], -np.eye(3) * [40.0, 20.0, 20.0]])
+    mirrored = g * np.array([1.0, 1.0, -1.0])
+    assert small_fit(g, mirrored) is None
+    # Nearly so: still declined (the gap is below QCP_GAP_RTOL of the scale).
+    assert small_fit(g, mirrored + np.array([0.0, 1e-3, 0.0]) * g[:, [2]]) is None
+    # Measured points on one line (a geometry that is not): the roll is undetermined.
+    line = np.outer(np.arange(4.0), [1.0, 2.0, 3.0])
+    assert small_fit(PAPER_GEOMETRY_MM, line) is None
+    # All points measured at one spot.
+    assert small_fit(PAPER_GEOMETRY_MM, np.zeros((4, 3))) is None
+    # There the fitter gives exactly what the SVD gives, as before.
+    fitter = RigidFitter(PAPER_GEOMETRY_MM)
+    fit = fitter.fit(line, np.ones(4, dtype=bool))
+    g0 = PAPER_GEOMETRY_MM - PAPER_GEOMETRY_MM.mean(axis=0)
+    ref = geometry._kabsch(g0, PAPER_GEOMETRY_MM.mean(axis=0), line)
+    assert fit is not None
+    np.testing.assert_array_equal(fit.rotation, ref.rotation)
+    np.testing.assert_array_equal(fit.residual_mm, ref.residual_mm)
+    assert np.linalg.det(fit.rotation) == pytest.approx(1.0)
+
+
+def test_non_finite_points_fail_as_the_svd_does() -> None:
+    points = PAPER_GEOMETRY_MM.copy()
+    points[1, 0] = np.nan
+    assert small_fit(PAPER_GEOMETRY_MM, points) is None
+    with pytest.raises(np.linalg.LinAlgError):
+        rigid_fit(PAPER_GEOMETRY_MM, points)
+
+
+def test_large_sets_are_fitted_by_the_svd() -> None:
+    rng = np.random.default_rng(31)
+    m = SMALL_FIT_ROWS + 4
+    g = rng.normal(size=(m, 3)) * 50.0
+    p = random_case(rng, g)
+    fit = RigidFitter(g).fit(p, np.ones(m, dtype=bool))
+    g_mean = g.mean(axis=0)
+    ref = geometry._kabsch(g - g_mean, g_mean, p)
+    assert fit is not None
+    np.testing.assert_array_equal(fit.rotation, ref.rotation)
+    assert_agrees(fit, g, p)
+
+
+def test_fits_are_fresh_arrays_that_later_fits_leave_alone() -> None:
+    # The results are views into one buffer per fit: a caller keeping a pose (a
+    # published frame) must not see it change with the next frame's fit.
+    rng = np.random.default_rng(41)
+    fitter = RigidFitter(PAPER_GEOMETRY_MM)
+    every = np.ones(4, dtype=bool)
+    first = fitter.fit(random_case(rng, PAPER_GEOMETRY_MM), every)
+    assert first is not None
+    kept = (first.rotation.copy(), first.translation_mm.copy(), first.residual_mm.copy())
+    fitter.fit(random_case(rng, PAPER_GEOMETRY_MM), every)
+    np.testing.assert_array_equal(first.rotation, kept[0])
+    np.testing.assert_array_equal(first.translation_mm, kept[1])
+    np.testing.assert_array_equal(first.residual_mm, kept[2])
