@@ -8,7 +8,9 @@ Prints one table (median and worst over seeds where it says so):
 * occlusion of each fiducial (still and hand-held, 0.3/0.5/1.0 mm, random directions):
   detection and clearing delays, wrong names, spikes reaching the output;
 * false ``occluded``/``geometry`` alarms per hour on nominal still and hand-held streams;
-* reconstruction RMS of a covered fiducial and of one missing for 2 s on a moving array.
+* reconstruction RMS of a covered fiducial and of one missing for 2 s on a moving array,
+  on the paper's coplanar array and on a tetrahedral one of similar size (what geometry
+  would meet the targets), with each fiducial's lever-arm gain over the other three.
 
 Run: ``.venv/bin/python benchmarks/robustness.py [--seeds N]`` (default 3; about 3 minutes
 on an idle 2-core machine).
@@ -28,6 +30,7 @@ from kf_clients.sim.scenarios.base import Scenario
 from kf_service.assembly import build_tracker
 from kf_service.config import ArrayConfig, FilterConfig, ServiceConfig
 from kf_service.core import FilterBank, PaperNoise
+from kf_service.core.covered import reconstruction_gain
 from kf_service.core.tracker import ArrayTracker, FiducialStatus, TrackResult
 
 BURN_IN = paper.BURN_IN_FRAMES
@@ -59,6 +62,11 @@ def run(tracker: ArrayTracker, scenario: Scenario) -> list[TrackResult]:
         out.append(tracker.step(scenario.raw_mm[k], dt))
         last = k
     return out
+
+
+#: A regular tetrahedron of circumradius 200 mm (the paper's fiducials lie 110–311 mm from
+#: their centre): non-coplanar, no near-coincident pair.
+TETRAHEDRON_MM = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]) * 200.0 / np.sqrt(3)
 
 
 def positions(results: list[TrackResult]) -> np.ndarray:
@@ -109,6 +117,43 @@ def alarms(results: list[TrackResult]) -> tuple[int, int]:
     occ_raises = int((np.diff(occ, axis=0, prepend=0) == 1).sum())
     geo_raises = int((np.diff(geo, prepend=0) == 1).sum())
     return occ_raises, geo_raises
+
+
+def covered_rms(
+    fid: int, moving: bool, seeds: range, geometry_mm: np.ndarray | None = None
+) -> float:
+    """RMS error of fiducial ``fid`` covered by a 0.5 mm step, from its raise to the cover's end."""
+    acc = Occlusions()
+    for seed in seeds:
+        sc = occlusion.generate(seed, fiducial=fid, moving=moving, geometry_mm=geometry_mm)
+        tracker = build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4])
+        occlusion_outcome(sc, run(tracker, sc), acc)
+    return float(np.sqrt(np.mean(acc.covered_sq))) if acc.covered_sq else float("nan")
+
+
+def missing_rms(fid: int, seeds: range, geometry_mm: np.ndarray | None = None) -> float:
+    """RMS error of fiducial ``fid`` missing for 2 s on a hand-held array."""
+    sq: list[float] = []
+    for seed in seeds:
+        sc = occlusion.generate(
+            seed, fiducial=fid, moving=True, hidden=True, geometry_mm=geometry_mm
+        )
+        _, first, end = sc.events[0]
+        results = run(build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4]), sc)
+        status = np.array([r.status[fid - 1] for r in results[first:end]])
+        assert (status == FiducialStatus.RECONSTRUCTED).all()
+        err = np.linalg.norm(positions(results) - sc.truth_mm, axis=2)[first:end, fid - 1]
+        sq.extend((err**2).tolist())
+    return float(np.sqrt(np.mean(sq)))
+
+
+def lever_arm_gains(geometry_mm: np.ndarray) -> str:
+    """√tr K per fiducial: 3D RMS of its reconstruction per unit error per axis of the others."""
+    gains = []
+    for row in range(geometry_mm.shape[0]):
+        others = np.arange(geometry_mm.shape[0]) != row
+        gains.append(np.sqrt(np.trace(reconstruction_gain(geometry_mm, others, row))))
+    return ", ".join(f"{row + 1} {gain:.1f}" for row, gain in enumerate(gains))
 
 
 def fmt(values: list[float]) -> str:
@@ -214,30 +259,33 @@ def main() -> None:
 
     # Covered-fiducial reconstruction per fiducial (0.5 mm, both still and moving).
     for fid in (1, 2, 3, 4):
-        parts = []
-        for moving in (False, True):
-            acc = Occlusions()
-            for seed in seeds:
-                sc = occlusion.generate(seed, fiducial=fid, moving=moving)
-                tracker = build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4])
-                occlusion_outcome(sc, run(tracker, sc), acc)
-            rms = np.sqrt(np.mean(acc.covered_sq)) if acc.covered_sq else float("nan")
-            parts.append(f"{'hand-held' if moving else 'still'} {rms:.3f}")
-        rows.append((f"covered fiducial {fid} RMS (0.5 mm)", " mm, ".join(parts) + " mm"))
+        still, held = covered_rms(fid, False, seeds), covered_rms(fid, True, seeds)
+        rows.append(
+            (
+                f"covered fiducial {fid} RMS (0.5 mm)",
+                f"still {still:.3f} mm, hand-held {held:.3f} mm",
+            )
+        )
 
     # A fiducial missing for 2 s on a moving array.
     for fid in (1, 2, 3, 4):
-        sq = []
-        for seed in seeds:
-            sc = occlusion.generate(seed, fiducial=fid, moving=True, hidden=True)
-            _, first, end = sc.events[0]
-            results = run(build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4]), sc)
-            status = np.array([r.status[fid - 1] for r in results[first:end]])
-            assert (status == FiducialStatus.RECONSTRUCTED).all()
-            err = np.linalg.norm(positions(results) - sc.truth_mm, axis=2)[first:end, fid - 1]
-            sq.extend((err**2).tolist())
         rows.append(
-            (f"missing fiducial {fid}, 2 s hand-held", f"RMS {np.sqrt(np.mean(sq)):.3f} mm")
+            (f"missing fiducial {fid}, 2 s hand-held", f"RMS {missing_rms(fid, seeds):.3f} mm")
+        )
+
+    # What the geometry allows: the lever-arm gain, and the same cases on a tetrahedron.
+    rows.append(("lever-arm gain √tr K, paper array", lever_arm_gains(paper.PAPER_GEOMETRY_MM)))
+    rows.append(("lever-arm gain √tr K, tetrahedron", lever_arm_gains(TETRAHEDRON_MM)))
+    for fid in (1, 2, 3, 4):
+        still = covered_rms(fid, False, seeds, TETRAHEDRON_MM)
+        held = covered_rms(fid, True, seeds, TETRAHEDRON_MM)
+        missing = missing_rms(fid, seeds, TETRAHEDRON_MM)
+        rows.append(
+            (
+                f"tetrahedron, fiducial {fid} RMS (0.5 mm)",
+                f"covered still {still:.3f} mm, hand-held {held:.3f} mm; "
+                f"missing 2 s hand-held {missing:.3f} mm",
+            )
         )
 
     # Dropout, if the simulator engineer's scenario is there.
@@ -275,6 +323,22 @@ def main() -> None:
             ns.append(time.perf_counter_ns() - t_start)
         us = np.array(ns[200:]) / 1e3
         timings[name] = (float(np.median(us)), float(np.percentile(us, 99)))
+    # The frames of a cover, when the judge also runs the covered fiducial's estimates.
+    for moving in (False, True):
+        sc_cover = occlusion.generate(0, fiducial=1, moving=moving, duration_s=4.0)
+        _, first, end = sc_cover.events[0]
+        covered_tracker = build_tracker(config({}, sc_cover.geometry_mm), "array", [1, 2, 3, 4])
+        ns = []
+        for k, z in enumerate(sc_cover.raw_mm):
+            t_start = time.perf_counter_ns()
+            covered_tracker.step(z, 0.005 if k else 1.0)
+            ns.append(time.perf_counter_ns() - t_start)
+        us = np.array(ns[first + 30 : end]) / 1e3  # from about its raise to the cover's end
+        where = "hand-held" if moving else "still"
+        timings[f"default + geometry, fiducial 1 covered ({where})"] = (
+            float(np.median(us)),
+            float(np.percentile(us, 99)),
+        )
     base = timings["FilterBank.step"][0]
     for name, (median, p99) in timings.items():
         rows.append(

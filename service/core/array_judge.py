@@ -151,11 +151,11 @@ class ArrayJudge:
         self._alarm = False
         self._raised_by_geometry = False
         self._sigma = np.sqrt(r_mm2)
-        self._anchor = StillAnchor(n)
+        self._anchor = StillAnchor(n, r_mm2)
         self._blend: dict[tuple[bytes, int], FloatArray] = {}
-        self._gains: dict[tuple[bytes, int], FloatArray] = {}
+        self._gains: dict[tuple[bytes, int], tuple[FloatArray, FloatArray]] = {}
         self._steps_b: dict[int, StepEstimate] = {}
-        self._r_cov = np.diag(np.asarray(r_mm2, dtype=np.float64))
+        self._r_info = np.diag(1.0 / np.asarray(r_mm2, dtype=np.float64))
 
     def drop(self, rows: BoolArray) -> None:
         """Forget ``rows`` (their filters were reset)."""
@@ -261,12 +261,14 @@ class ArrayJudge:
         reconstruction, both as ``{row: position (3,) mm}``.
         """
         anchor, steps, result = self._anchor, self._steps_b, frame.result
-        anchor.push(result.position_mm)
+        anchor.push(frame.z_mm, result.position_mm, result.std_mm)
         anchored: dict[int, FloatArray] = {}
         covered: dict[int, FloatArray] = {}
         if not (newly_latched or steps or anchor.anchors):
             return anchored, covered  # the common case: nothing covered
-        still = not frame.moving and self._slow(result, trusted)
+        still = not frame.moving
+        if still and (newly_latched or anchor.anchors):
+            still = self._slow(result, trusted)
         if anchor.anchors and not still:
             # Rotation is no longer negligible: the anchors end, and their clearing test
             # gives way to the pose's (from a fresh window).
@@ -279,10 +281,12 @@ class ArrayJudge:
         if newly_latched:
             row = latched_rows[0]
             steps[row] = StepEstimate()
-            if still and frame.still_run >= anchor.history:
-                # Only at the raise, and only if the still model covers the whole history:
-                # the reference must predate the cover, and the array not have turned.
-                anchor.start(row, trusted)
+            # Only at the raise, and only over frames where the still model was the output
+            # (the array has not turned), at least as many as the step test needs.
+            span = min(frame.still_run, anchor.history)
+            if still and span >= 2 * self._steps.window and anchor.start(row, trusted, span):
+                seed = anchor.anchors[row]
+                steps[row].add(seed.step_mm, np.diag(1.0 / seed.step_var_mm2))
         for row in [row for row in anchor.anchors if trusted[row]]:
             anchor.stop(row)  # its restarted filter is trusted again
         if fit is None:
@@ -298,18 +302,21 @@ class ArrayJudge:
                 anchored[row] = covered[row] = estimate + blend @ (rebuilt - estimate)
                 z_row = frame.z_mm[row]
                 if step is not None and np.isfinite(z_row).all():
-                    step.add(z_row - anchored[row], self._r_cov)
+                    step.add(z_row - anchored[row], self._r_info)
                 continue
             own = position[row]
             if step is None or not np.isfinite(own).all():
                 continue
             # The pose's reconstruction and the fiducial's own (shifted) filter, both in
-            # units of the trusted filters' variance: the reconstruction's covariance is
-            # the lever-arm gain K, the own filter's about the identity.
-            var = float(np.mean(result.std_mm[trusted] ** 2))
-            k_rec = var * (rotation @ self._gain(trusted, row) @ rotation.T)
+            # units of the trusted filters' variance σ² (their mean per axis): the
+            # reconstruction's covariance is σ²·K (the lever-arm gain), the own filter's
+            # about σ²·I, so one frame's observation of the step weighs (K + I)⁻¹ / σ².
+            std = result.std_mm[trusted]
+            var = float((std * std).sum()) / std.size
+            gain, info = self._gain(trusted, row)
+            k_rec = var * (rotation @ gain @ rotation.T)
             k_own = var * np.eye(3)
-            step.add(own - rebuilt, k_rec + k_own)
+            step.add(own - rebuilt, rotation @ info @ rotation.T / var)
             known = step.value()
             if known is not None:
                 b, b_cov = known
@@ -326,14 +333,16 @@ class ArrayJudge:
         velocity = result.velocity_mm_s[trusted]
         return bool((velocity * velocity).sum(axis=1).max(initial=0.0) < ANCHOR_SPEED_MM_S**2)
 
-    def _gain(self, trusted: BoolArray, row: int) -> FloatArray:
-        """``reconstruction_gain`` of ``row`` from the ``trusted`` rows, cached, (3, 3)."""
+    def _gain(self, trusted: BoolArray, row: int) -> tuple[FloatArray, FloatArray]:
+        """``reconstruction_gain`` K of ``row`` from the ``trusted`` rows and ``(K + I)⁻¹``,
+        both in the array frame, (3, 3), cached per subset."""
         key = (trusted.tobytes(), row)
-        gain = self._gains.get(key)
-        if gain is None:
+        cached = self._gains.get(key)
+        if cached is None:
             gain = reconstruction_gain(self.settings.geometry_mm, trusted, row)
-            self._gains[key] = gain
-        return gain
+            cached = (gain, np.asarray(np.linalg.inv(gain + np.eye(3)), dtype=np.float64))
+            self._gains[key] = cached
+        return cached
 
     def _blend_gain(self, trusted: BoolArray, row: int) -> FloatArray:
         """Weight of the pose's reconstruction against ``row``'s anchor, array frame (3, 3).
@@ -350,7 +359,9 @@ class ArrayJudge:
         if cached is not None:
             return cached
         c = 1.0 + 2.0 / int(trusted.sum())
-        gain = np.asarray(c * np.linalg.inv(self._gain(trusted, row) + c * np.eye(3)), np.float64)
+        gain = np.asarray(
+            c * np.linalg.inv(self._gain(trusted, row)[0] + c * np.eye(3)), np.float64
+        )
         self._blend[key] = gain
         return gain
 

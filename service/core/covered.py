@@ -32,21 +32,35 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 #: Frames of history kept: more than the worst detection delay measured (52 frames for
-#: a 0.3 mm step, ``benchmarks/robustness.py``), so the reference predates the onset.
+#: a 0.3 mm step, ``benchmarks/robustness.py``), so that the span can predate the onset.
 HISTORY_FRAMES = 80
+
+
+#: Frames on each side of the change point, at least: a mean of fewer is too noisy.
+MIN_SEGMENT_FRAMES = 5
+
+#: The change point's statistic (χ²-like, 3 dof, maximised over the splits) below which
+#: no step is seen in the history: the cover began before it and no anchor is set.
+MIN_STEP_SCORE = 20.0
 
 
 class Anchor(NamedTuple):
     """One fiducial's reference.
 
     Attributes:
-        position_mm: its filtered position at the reference frame, (3,).
+        position_mm: its position at the reference frame, (3,).
         others_mm: the carrying fiducials' filtered positions at that frame, NaN for
             the rest, (N, 3).
+        carriers: the rows of ``others_mm`` that hold a position, (N,).
+        step_mm: the step its measurements took after the reference, (3,).
+        step_var_mm2: that step's variance per axis, (3,).
     """
 
     position_mm: FloatArray
     others_mm: FloatArray
+    carriers: BoolArray
+    step_mm: FloatArray
+    step_var_mm2: FloatArray
 
 
 class StillAnchor:
@@ -54,40 +68,75 @@ class StillAnchor:
 
     Args:
         n: fiducials (rows).
+        r_mm2: measurement variance per axis, (3,) mm².
         history: frames of history kept.
     """
 
-    def __init__(self, n: int, history: int = HISTORY_FRAMES) -> None:
+    def __init__(self, n: int, r_mm2: FloatArray, history: int = HISTORY_FRAMES) -> None:
         self.n = n
         self.history = history
-        self._p = np.full((history, n, 3), np.nan)
+        self._r = np.asarray(r_mm2, dtype=np.float64)
+        # Per frame: measurement, filtered position and its 1-σ, each (N, 3).
+        self._frames = np.full((history, 3, n, 3), np.nan)
         self._k = 0
         self.anchors: dict[int, Anchor] = {}
 
-    def push(self, position_mm: FloatArray) -> None:
-        """This frame's filtered positions, (N, 3) mm, NaN rows without an estimate."""
-        self._p[self._k % self.history] = position_mm
+    def push(self, z_mm: FloatArray, position_mm: FloatArray, std_mm: FloatArray) -> None:
+        """This frame's measurements (after the spike gate), filtered positions and their
+        1-σ, each (N, 3) mm, NaN rows where there is none."""
+        slot = self._frames[self._k % self.history]
+        slot[0] = z_mm
+        slot[1] = position_mm
+        slot[2] = std_mm
         self._k += 1
 
-    def _ordered(self) -> FloatArray:
-        """The history of filtered positions, oldest first, (H', N, 3)."""
-        h = min(self._k, self.history)
-        return self._p[np.arange(self._k - h, self._k) % self.history]
+    def start(self, row: int, others: BoolArray, frames: int) -> bool:
+        """Anchor ``row`` to the last ``frames`` frames of history; True if it could be.
 
-    def start(self, row: int, others: BoolArray) -> bool:
-        """Anchor ``row`` to the oldest frame in the history; True if it could be.
-
-        ``others`` (N,) are the fiducials whose displacement will carry the anchor; at
-        least one of them, and ``row``, need a filtered position at that frame.
+        ``others`` (N,) are the fiducials whose displacement carries the anchor (those
+        filtered over the whole span are used). Each measurement of ``row`` is carried
+        back to the span's first frame by their mean displacement since; the onset of the
+        cover is the change point of that series (two segments of unknown means, the
+        split maximising ``n₁n₂/n · |mean₁ − mean₂|²`` whitened by R). The anchor is the
+        mean before the onset, fused per axis with ``row``'s filtered position at the
+        first frame (independent of it, and far more precise after a long still spell).
+        No anchor when the span is too short or shows no step: the cover may predate it.
         """
-        p = self._ordered()
-        carriers = np.asarray(np.isfinite(p[:, others]).all(axis=2))
-        usable = np.isfinite(p[:, row]).all(axis=1) & carriers.any(axis=1)
-        if not usable.any():
+        h = min(self._k, self.history, frames)
+        if h < 2 * MIN_SEGMENT_FRAMES:
             return False
-        ref = int(np.flatnonzero(usable)[0])
-        others_p = np.where(others[:, None], p[ref], np.nan)
-        self.anchors[row] = Anchor(p[ref, row].copy(), others_p)
+        span = self._frames[np.arange(self._k - h, self._k) % self.history]
+        z, p, std = span[:, 0], span[:, 1], span[:, 2]
+        carriers = others & np.isfinite(p).all(axis=(0, 2))
+        if not carriers.any() or not np.isfinite(p[0, row]).all():
+            return False
+        common = p[:, carriers].mean(axis=1)
+        carried = z[:, row] - (common - common[0])
+        carried = carried[np.isfinite(carried).all(axis=1)]
+        n = carried.shape[0]
+        if n < 2 * MIN_SEGMENT_FRAMES:
+            return False
+        before = np.cumsum(carried, axis=0)
+        split = np.arange(MIN_SEGMENT_FRAMES, n - MIN_SEGMENT_FRAMES + 1)
+        mean_pre = before[split - 1] / split[:, None]
+        mean_post = (before[-1] - before[split - 1]) / (n - split)[:, None]
+        score = (split * (n - split) / n) * (((mean_pre - mean_post) ** 2) / self._r).sum(axis=1)
+        best = int(np.argmax(score))
+        if score[best] < MIN_STEP_SCORE:
+            return False
+        onset = int(split[best])
+        var_pre = self._r / onset
+        var_ref = std[0, row] ** 2
+        position = (mean_pre[best] / var_pre + p[0, row] / var_ref) / (1 / var_pre + 1 / var_ref)
+        var_position = 1.0 / (1 / var_pre + 1 / var_ref)
+        others_p = np.where(carriers[:, None], p[0], np.nan)
+        self.anchors[row] = Anchor(
+            position,
+            others_p,
+            carriers,
+            mean_post[best] - position,
+            self._r / (n - onset) + var_position,
+        )
         return True
 
     def stop(self, row: int) -> None:
@@ -105,10 +154,11 @@ class StillAnchor:
         anchor = self.anchors.get(row)
         if anchor is None:
             return None
-        rows = others & np.isfinite(anchor.others_mm).all(axis=1)
-        if not rows.any():
+        rows = others & anchor.carriers
+        count = int(rows.sum())
+        if count == 0:
             return None
-        shift: FloatArray = (position_mm[rows] - anchor.others_mm[rows]).mean(axis=0)
+        shift: FloatArray = (position_mm[rows] - anchor.others_mm[rows]).sum(axis=0) / count
         placed: FloatArray = anchor.position_mm + shift
         return placed
 
@@ -143,9 +193,10 @@ class StepEstimate:
         self._info = np.zeros((3, 3))
         self._sum = np.zeros(3)
 
-    def add(self, observed_mm: FloatArray, cov_mm2: FloatArray) -> None:
-        """One observation of ``b``, (3,) mm, with its covariance, (3, 3) mm²."""
-        weight = np.linalg.inv(cov_mm2)
+    def add(self, observed_mm: FloatArray, weight_mm2: FloatArray) -> None:
+        """One observation of ``b``, (3,) mm, with its information (inverse covariance),
+        (3, 3) 1/mm²: callers that reuse one covariance invert it once."""
+        weight = weight_mm2
         self._info += weight
         self._sum += weight @ observed_mm
 

@@ -48,47 +48,77 @@ def test_reconstruction_gain_shows_fiducial_1s_lever_arm() -> None:
     assert traces == sorted(traces, reverse=True)
 
 
-def test_still_anchor_carries_the_reference_by_the_common_displacement() -> None:
-    anchor = StillAnchor(4, history=10)
+R_MM2 = np.array([0.0225, 0.0225, 0.0441])
+
+
+def still_stream(
+    rng: np.random.Generator, frames: int, onset: int, step: np.ndarray, drift_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Truth (T, 4, 3) of a drifting still array and measurements with fiducial 1 shifted
+    by ``step`` from ``onset`` on; the "filtered" positions are the truth itself."""
     base = PAPER_GEOMETRY_MM + 1000.0
-    assert not anchor.start(0, others_of(0))  # no history yet
-    for k in range(15):
-        frame = base + 0.01 * k  # a slow common drift
-        frame[0] += 0.5 if k >= 8 else 0.0  # the covered fiducial's filter moves off
-        anchor.push(frame)
-    assert anchor.start(0, others_of(0))
-    # The reference is the oldest frame kept (k = 5), before the cover.
-    now = base + 0.2
+    truth = base + drift_mm * np.arange(frames)[:, None, None]
+    z = truth + rng.normal(size=truth.shape) * np.sqrt(R_MM2)
+    z[onset:, 0] += step
+    return truth, z
+
+
+def test_still_anchor_finds_the_onset_and_carries_the_position() -> None:
+    rng = np.random.default_rng(3)
+    step = np.array([0.0, 0.0, 0.5])  # along the normal: what the pose cannot see
+    truth, z = still_stream(rng, 80, onset=60, step=step, drift_mm=0.002)
+    anchor = StillAnchor(4, R_MM2, history=80)
+    assert not anchor.start(0, others_of(0), 80)  # no history yet
+    std = np.full((4, 3), 1.0)  # the filter at the first frame barely counts
+    for k in range(80):
+        filtered = truth[k].copy()
+        filtered[0] = z[k, 0]  # fiducial 1's own filter follows its shifted measurement
+        anchor.push(z[k], filtered, std)
+    assert anchor.start(0, others_of(0), 80)
+    seed = anchor.anchors[0]
+    # 60 frames before the onset: the anchor is their mean (σ/√60 per axis).
+    assert np.all(np.abs(seed.position_mm - truth[0, 0]) < 4 * np.sqrt(R_MM2 / 60))
+    assert np.all(np.abs(seed.step_mm - step) < 4 * np.sqrt(seed.step_var_mm2))
+    # Carried by the others' mean displacement since the span's first frame.
+    now = truth[-1] + 0.3
     estimate = anchor.estimate(0, now, others_of(0))
     assert estimate is not None
-    np.testing.assert_allclose(estimate, base[0] + 0.2, atol=1e-12)
-    # Only fiducials present at the reference carry it; without any, no estimate.
+    np.testing.assert_allclose(estimate, seed.position_mm + (now[1] - truth[0, 1]), atol=1e-9)
     assert anchor.estimate(0, now, np.zeros(4, dtype=bool)) is None
     assert anchor.estimate(1, now, others_of(1)) is None  # never anchored
     anchor.stop(0)
     assert anchor.estimate(0, now, others_of(0)) is None
 
 
-def test_still_anchor_skips_frames_without_a_position() -> None:
-    anchor = StillAnchor(4, history=6)
-    base = PAPER_GEOMETRY_MM + 1000.0
-    for k in range(6):
-        frame = base.copy()
-        if k < 3:
-            frame[2] = np.nan  # fiducial 2 had no filter yet
-        anchor.push(frame + 0.1 * k)
-    assert anchor.start(2, others_of(2))
-    estimate = anchor.estimate(2, base + 1.0, others_of(2))
-    assert estimate is not None
-    np.testing.assert_allclose(estimate, base[2] + 1.0, atol=1e-12)
+def test_still_anchor_weighs_a_precise_filter_at_the_first_frame() -> None:
+    rng = np.random.default_rng(4)
+    truth, z = still_stream(rng, 60, onset=40, step=np.array([0.4, 0.0, 0.0]), drift_mm=0.0)
+    anchor = StillAnchor(4, R_MM2, history=60)
+    for k in range(60):
+        std = np.full((4, 3), 1e-4 if k == 0 else 1.0)  # a long-converged filter at frame 0
+        anchor.push(z[k], truth[k], std)
+    assert anchor.start(0, others_of(0), 60)
+    np.testing.assert_allclose(anchor.anchors[0].position_mm, truth[0, 0], atol=1e-3)
+
+
+def test_still_anchor_refuses_a_span_without_a_step_or_too_short() -> None:
+    rng = np.random.default_rng(5)
+    truth, z = still_stream(rng, 80, onset=0, step=np.array([0.5, 0.0, 0.0]), drift_mm=0.0)
+    anchor = StillAnchor(4, R_MM2, history=80)
+    for k in range(80):
+        anchor.push(z[k], truth[k], np.full((4, 3), 0.05))
+    # The cover predates the span: no change point, so no anchor on the shifted point.
+    assert not anchor.start(0, others_of(0), 80)
+    assert not anchor.start(0, others_of(0), 6)
+    assert not anchor.anchors
 
 
 def test_step_estimate_is_the_information_weighted_mean() -> None:
     step = StepEstimate()
     assert step.value() is None
     precise, vague = np.diag([0.01, 0.01, 0.01]), np.diag([1.0, 1.0, 100.0])
-    step.add(np.array([0.5, 0.0, 0.0]), precise)
-    step.add(np.array([1.5, 1.0, 3.0]), vague)
+    step.add(np.array([0.5, 0.0, 0.0]), np.linalg.inv(precise))
+    step.add(np.array([1.5, 1.0, 3.0]), np.linalg.inv(vague))
     known = step.value()
     assert known is not None
     b, cov = known
