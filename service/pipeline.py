@@ -390,12 +390,14 @@ class ArrayPipeline:
         velocities = result.velocity_mm_s.tolist()
         stds = result.std_mm.tolist()
         nis = result.nis.tolist()
+        codes = result.status.tolist()
         fiducials = []
         statuses: list[Status] = []
         for row, fid in enumerate(self.ids):
-            status = STATUS_NAMES[result.status[row]]
+            status = STATUS_NAMES[codes[row]]
             xyz, vel, std = positions[row], velocities[row], stds[row]
-            if status == "lost" or not all(map(math.isfinite, xyz + vel + std)):
+            # One sum per row: a NaN or an infinity anywhere makes it non-finite.
+            if status == "lost" or not math.isfinite(sum(xyz) + sum(vel) + sum(std)):
                 status = "lost"
                 fiducials.append(FilteredFiducial(fid, None, None, None, "lost", None))
             else:
