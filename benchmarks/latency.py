@@ -1,13 +1,16 @@
 """End-to-end latency of kf-service against a bare relay, in one run, on loopback.
 
-Starts the real ``kf-service`` and ``benchmarks/relay.py`` (decode + republish, no
-filtering) as subprocesses with the same Zenoh settings, then drives each in turn from
-this process: N arrays × 200 fps of 4 fiducials, ``t_ns`` stamped at send, latency =
-receive time − ``t_ns`` of the filtered frame (one host, one clock). Runs alternate
-service/relay so that drift in the machine's load hits both alike. Prints p50/p99
-latency and loss for both and their ratio, the service's own ``kf_processing_seconds``
-p99 (from its /metrics histogram), and the largest number of arrays the service holds
-at 200 fps with no loss and p99 under 5 ms.
+Starts the real ``kf-service`` twice, with the built-in defaults (no array geometry) and
+with every benchmark array's geometry configured (pose, occlusion tests,
+reconstruction), and ``benchmarks/relay.py`` (decode + republish, no filtering), as
+subprocesses with the same Zenoh settings, then drives each in turn from this process:
+N arrays × 200 fps of 4 fiducials with the paper's noise, ``t_ns`` stamped at send,
+latency = receive time − ``t_ns`` of the filtered frame (one host, one clock). Runs
+alternate between the targets so that drift in the machine's load hits all alike.
+Prints p50/p99 latency and loss for each and the services' ratios to the relay, each
+service's own ``kf_processing_seconds`` p99 (from its /metrics histogram), and the
+largest number of arrays the default service holds at 200 fps with no loss and p99
+under 5 ms.
 
     python benchmarks/latency.py                 # default transport
     python benchmarks/latency.py --low-latency   # Zenoh low-latency unicast
@@ -31,17 +34,45 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
+import numpy as np
 
 from kf_service.transport import Bus, BusSettings
 from kf_service.wire import RawFiducial, RawFrame, encode, stream_key
 
 HERE = Path(__file__).resolve().parent
-FIDUCIALS = [
-    RawFiducial(1, (-180.0, 180.0, 1230.0)),
-    RawFiducial(2, (170.0, -150.0, 1230.0)),
-    RawFiducial(3, (50.0, -130.0, 1230.0)),
-    RawFiducial(4, (70.0, -110.0, 1230.0)),
-]
+FIDUCIALS_MM = np.array(
+    [
+        [-180.0, 180.0, 1230.0],
+        [170.0, -150.0, 1230.0],
+        [50.0, -130.0, 1230.0],
+        [70.0, -110.0, 1230.0],
+    ]
+)
+NOISE_STD_MM = (0.15, 0.15, 0.21)
+#: Distinct noisy frames cycled through by the sender (5 s at 200 fps).
+NOISY_FRAMES = 1000
+#: Arrays the geometry-configured service knows (a0 … a15).
+GEOMETRY_ARRAYS = 16
+
+
+def noisy_frames(seed: int = 0) -> list[list[RawFiducial]]:
+    """A still array with the paper's noise, as RawFrame fiducial lists."""
+    rng = np.random.default_rng(seed)
+    z = FIDUCIALS_MM + rng.normal(size=(NOISY_FRAMES, 4, 3)) * np.array(NOISE_STD_MM)
+    return [
+        [RawFiducial(i + 1, (x, y, w)) for i, (x, y, w) in enumerate(frame)] for frame in z.tolist()
+    ]
+
+
+def geometry_yaml() -> str:
+    """The ``arrays`` section giving every benchmark array its (centred) geometry."""
+    centred = FIDUCIALS_MM - FIDUCIALS_MM.mean(axis=0)
+    fiducials = "".join(
+        f"      {i + 1}: [{x:.3f}, {y:.3f}, {z:.3f}]\n" for i, (x, y, z) in enumerate(centred)
+    )
+    return "arrays:\n" + "".join(
+        f"  - name: a{k}\n    fiducials:\n{fiducials}" for k in range(GEOMETRY_ARRAYS)
+    )
 
 
 class _Stamp(msgspec.Struct):
@@ -52,6 +83,7 @@ class _Stamp(msgspec.Struct):
 
 
 STAMP_DECODER = msgspec.json.Decoder(_Stamp)
+FRAMES = noisy_frames()
 
 
 def free_port() -> int:
@@ -135,8 +167,9 @@ def drive(target: Target, n_arrays: int, rate_hz: float, duration_s: float, low:
             pause = due - time.perf_counter()
             if pause > 0:
                 time.sleep(pause)
+            fiducials = FRAMES[k % NOISY_FRAMES]
             for put in puts:
-                put(encode(RawFrame(seq=k, t_ns=time.time_ns(), fiducials=FIDUCIALS)))
+                put(encode(RawFrame(seq=k, t_ns=time.time_ns(), fiducials=fiducials)))
             if k >= warmup:
                 sent += n_arrays
         elapsed = time.perf_counter() - t0
@@ -176,21 +209,22 @@ def main() -> int:
         args.duration, args.repeats = 1.0, 1
     low = args.low_latency
 
+    zenoh_yaml = f"zenoh:\n  multicast_scouting: false\n  low_latency: {str(low).lower()}\n"
     config = Path(tempfile.mkstemp(suffix=".yaml")[1])
-    config.write_text(f"zenoh:\n  multicast_scouting: false\n  low_latency: {str(low).lower()}\n")
-    svc_ep, relay_ep, metrics_port = (
-        f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}", free_port(),
-    )  # fmt: skip
-    service = Target(
-        "service",
-        [str(Path(sys.executable).parent / "kf-service"), "--config", str(config),
-         "--listen", svc_ep, "--metrics-port", str(metrics_port)],
-        svc_ep,
-        "ready:",
-    )  # fmt: skip
+    config.write_text(zenoh_yaml)
+    geometry_config = Path(tempfile.mkstemp(suffix=".yaml")[1])
+    geometry_config.write_text(zenoh_yaml + geometry_yaml())
+    services = {}
+    for name, path in (("service", config), ("service+geometry", geometry_config)):
+        endpoint, metrics_port = f"tcp/127.0.0.1:{free_port()}", free_port()
+        argv = [str(Path(sys.executable).parent / "kf-service"), "--config", str(path),
+                "--listen", endpoint, "--metrics-port", str(metrics_port)]  # fmt: skip
+        services[name] = (Target(name, argv, endpoint, "ready:"), metrics_port)
+    service = services["service"][0]
+    relay_ep = f"tcp/127.0.0.1:{free_port()}"
     relay_argv = [sys.executable, str(HERE / "relay.py"), "--listen", relay_ep]
     relay = Target("relay", relay_argv + (["--low-latency"] if low else []), relay_ep, "ready")
-    metrics_url = f"http://127.0.0.1:{metrics_port}/metrics"
+    targets = [services["service"][0], services["service+geometry"][0], relay]
     transport = "low-latency unicast" if low else "default"
     print(f"# transport: {transport}; {args.repeats} × {args.duration:g} s per target and load;"
           " 200 fps, 4 fiducials")  # fmt: skip
@@ -199,9 +233,9 @@ def main() -> int:
         print("|---:|---|---:|---:|---:|---:|")
         summary = []
         for n_arrays in (1, 16):
-            runs: dict[str, list[Run]] = {"service": [], "relay": []}
+            runs: dict[str, list[Run]] = {target.name: [] for target in targets}
             for _ in range(args.repeats):
-                for target in (service, relay):
+                for target in targets:
                     runs[target.name].append(drive(target, n_arrays, 200.0, args.duration, low))
             medians = {}
             for name, rs in runs.items():
@@ -213,13 +247,17 @@ def main() -> int:
                 print(f"| {n_arrays} | {name} | {fmt_us(p50)} | {fmt_us(p99)} | "
                       f"{loss:.2%} | {rate:.1%} |")  # fmt: skip
             summary.append((n_arrays, medians))
-        print("\n| arrays | p50 ratio service/relay | p99 ratio service/relay |")
-        print("|---:|---:|---:|")
+        print("\n| arrays | target | p50 ratio to relay | p99 ratio to relay |")
+        print("|---:|---|---:|---:|")
         for n_arrays, m in summary:
-            print(f"| {n_arrays} | {m['service'][0] / m['relay'][0]:.2f} | "
-                  f"{m['service'][1] / m['relay'][1]:.2f} |")  # fmt: skip
-        p99, count = processing_p99_s(metrics_url)
-        print(f"\nkf_processing_seconds p99 ≤ {p99 * 1e6:.0f} µs (bucket bound, {count} frames)")
+            for name in services:
+                print(f"| {n_arrays} | {name} | {m[name][0] / m['relay'][0]:.2f} | "
+                      f"{m[name][1] / m['relay'][1]:.2f} |")  # fmt: skip
+        print()
+        for name, (_, metrics_port) in services.items():
+            p99, count = processing_p99_s(f"http://127.0.0.1:{metrics_port}/metrics")
+            print(f"{name}: kf_processing_seconds p99 ≤ {p99 * 1e6:.0f} µs "
+                  f"(bucket bound, {count} frames)")  # fmt: skip
 
         print("\n| arrays | p99 µs | loss | sender rate | holds |")
         print("|---:|---:|---:|---:|---|")
@@ -237,9 +275,10 @@ def main() -> int:
             f"\nsustained: {best} arrays × 200 fps ({best * 200} frames/s) with no loss, p99 < 5 ms"
         )
     finally:
-        service.stop()
-        relay.stop()
+        for target in targets:
+            target.stop()
         config.unlink()
+        geometry_config.unlink()
     return 0
 
 
