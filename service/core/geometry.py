@@ -48,8 +48,8 @@ QCP_GAP_RTOL = 1e-3
 NEWTON_STEPS = 50
 NEWTON_RTOL = 1e-10
 
-#: Largest tilt of the quaternion (radians, about half the rotation's error) accepted
-#: from Newton's root without one Rayleigh-quotient refinement.
+#: Largest tilt of the quaternion (radians; the rotation's error is about twice it)
+#: accepted from Newton's root without one Rayleigh-quotient refinement.
 QCP_TILT_MAX = 1e-13
 
 
@@ -189,59 +189,9 @@ def _fit_small(geometry: _SmallGeometry, points: list[list[float]]) -> RigidFit 
         hzz += gz * z
         p_sq += x * x + y * y + z * z
     e0 = 0.5 * (geometry.sum_sq + p_sq)
-    # Horn's K: symmetric, traceless; its eigenvalues are ±s₁ ± s₂ ± s₃ (H's singular
-    # values, with an odd number of minus signs on s₃ when det H < 0).
-    k00, k01, k02, k03 = hxx + hyy + hzz, hyz - hzy, hzx - hxz, hxy - hyx
-    k11, k12, k13 = hxx - hyy - hzz, hxy + hyx, hzx + hxz
-    k22, k23 = -hxx + hyy - hzz, hyz + hzy
-    k33 = -hxx - hyy + hzz
-    # det(K − λI) = λ⁴ + c2 λ² + c1 λ + c0.
-    c2 = -2.0 * (
-        hxx * hxx + hxy * hxy + hxz * hxz + hyx * hyx + hyy * hyy
-        + hyz * hyz + hzx * hzx + hzy * hzy + hzz * hzz
-    )  # fmt: skip
-    c1 = -8.0 * (
-        hxx * (hyy * hzz - hyz * hzy) - hxy * (hyx * hzz - hyz * hzx)
-        + hxz * (hyx * hzy - hyy * hzx)
-    )  # fmt: skip
-    c0 = _det4_symmetric(k00, k01, k02, k03, k11, k12, k13, k22, k23, k33)
-    lam = e0
-    for _ in range(NEWTON_STEPS):
-        lam2 = lam * lam
-        b = (lam2 + c2) * lam
-        a = b + c1
-        slope = 2.0 * lam2 * lam + b + a  # P'(λ)
-        if not slope > 0.0:  # also NaN: below λ₁'s basin or degenerate
-            return None
-        step = (a * lam + c0) / slope
-        lam -= step
-        # Quadratic convergence: after a step this small the next would be ~1e-20·λ.
-        if abs(step) <= NEWTON_RTOL * lam:
-            break
-    else:
+    q = _horn_quaternion((hxx, hxy, hxz, hyx, hyy, hyz, hzx, hzy, hzz), e0)
+    if q is None:
         return None
-    # P'(λ₁) = Π (λ₁ − λⱼ) over j ≥ 2, with every factor ≤ λ₁ − λ₄ ≤ 2E₀: so
-    # gap ≥ P'(λ₁) / (2E₀)², and gap ≥ QCP_GAP_RTOL·E₀ is implied by the test below.
-    slope = 4.0 * lam * lam * lam + 2.0 * c2 * lam + c1
-    if not slope >= 4.0 * QCP_GAP_RTOL * e0 * e0 * e0:
-        return None
-    k = (k00, k01, k02, k03, k11, k12, k13, k22, k23, k33)
-    floor = 0.25 * slope * slope
-    first = _adjugate_column(k, lam, floor)
-    if first is None:
-        return None
-    # Newton's root carries the quartic's rounding, about ε·E₀²/gap, and the adjugate
-    # tilts q towards the other eigenvectors by that error over the gap. The Rayleigh
-    # quotient of that q is off by only gap·tilt² + ε·E₀, so it measures the tilt; when
-    # that is above ``QCP_TILT_MAX``, its adjugate column is taken instead, as accurate as
-    # the SVD's rotation (about ε·E₀/gap).
-    refined = _rayleigh(k, first)
-    q = first
-    if abs(lam - refined) * 4.0 * e0 * e0 > QCP_TILT_MAX * slope:
-        second = _adjugate_column(k, refined, floor)
-        if second is None:
-            return None
-        q = second
     q0, q1, q2, q3 = q
     norm_sq = q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3
     s = 2.0 / norm_sq
@@ -267,14 +217,89 @@ def _fit_small(geometry: _SmallGeometry, points: list[list[float]]) -> RigidFit 
         z -= rzx * gx + rzy * gy + rzz * gz
         out += (x, y, z)
         sq += x * x + y * y + z * z
-    flat = np.array(out)
-    return RigidFit(flat[:9].reshape(3, 3), flat[9:12], math.sqrt(sq / m), flat[12:].reshape(m, 3))
+    # Rows: the rotation's three, the translation, then the residuals.
+    table = np.array(out).reshape(-1, 3)
+    return RigidFit(table[:3], table[3], math.sqrt(sq / m), table[4:])
 
 
 Quaternion = tuple[float, float, float, float]
 #: Horn's symmetric 4×4 matrix by its upper triangle: k00, k01, k02, k03, k11, k12, k13,
 #: k22, k23, k33.
 Horn = tuple[float, float, float, float, float, float, float, float, float, float]
+
+
+#: A 3×3 matrix by rows: xx, xy, xz, yx, yy, yz, zx, zy, zz.
+Matrix3 = tuple[float, float, float, float, float, float, float, float, float]
+
+
+def _horn_quaternion(h: Matrix3, e0: float) -> Quaternion | None:
+    """The unnormalised quaternion of the best rotation for cross-covariance ``h``, or None.
+
+    ``h`` is ``H = Σ g0ᵢ p0ᵢᵀ`` (mm²) and ``e0`` an upper bound of ``λ₁`` (mm²). None
+    when the eigen-gap is below ``QCP_GAP_RTOL·e0`` or the iteration does not settle.
+    """
+    hxx, hxy, hxz, hyx, hyy, hyz, hzx, hzy, hzz = h
+    # Horn's K: symmetric, traceless; its eigenvalues are ±s₁ ± s₂ ± s₃ (H's singular
+    # values, with an odd number of minus signs on s₃ when det H < 0).
+    k = (
+        hxx + hyy + hzz, hyz - hzy, hzx - hxz, hxy - hyx,
+        hxx - hyy - hzz, hxy + hyx, hzx + hxz,
+        -hxx + hyy - hzz, hyz + hzy,
+        -hxx - hyy + hzz,
+    )  # fmt: skip
+    # det(K − λI) = λ⁴ + c2 λ² + c1 λ + c0.
+    c2 = -2.0 * (
+        hxx * hxx + hxy * hxy + hxz * hxz + hyx * hyx + hyy * hyy
+        + hyz * hyz + hzx * hzx + hzy * hzy + hzz * hzz
+    )  # fmt: skip
+    c1 = -8.0 * (
+        hxx * (hyy * hzz - hyz * hzy) - hxy * (hyx * hzz - hyz * hzx)
+        + hxz * (hyx * hzy - hyy * hzx)
+    )  # fmt: skip
+    lam = _largest_root(c2, c1, _det4_symmetric(*k), e0)
+    if lam is None:
+        return None
+    # P'(λ₁) = Π (λ₁ − λⱼ) over j ≥ 2, with every factor ≤ λ₁ − λ₄ ≤ 2E₀: so
+    # gap ≥ P'(λ₁) / (2E₀)², and gap ≥ QCP_GAP_RTOL·E₀ is implied by the test below.
+    slope = 4.0 * lam * lam * lam + 2.0 * c2 * lam + c1
+    if not slope >= 4.0 * QCP_GAP_RTOL * e0 * e0 * e0:
+        return None
+    floor = 0.25 * slope * slope
+    first = _adjugate_column(k, lam, floor)
+    if first is None:
+        return None
+    # Newton's root carries the quartic's rounding, about ε·E₀²/gap, and the adjugate
+    # tilts q towards the other eigenvectors by that error over the gap. The Rayleigh
+    # quotient of that q is off by only gap·tilt² + ε·E₀, so it measures the tilt; when
+    # that is above ``QCP_TILT_MAX``, its adjugate column is taken instead, as accurate as
+    # the SVD's rotation (about ε·E₀/gap).
+    refined = _rayleigh(k, first)
+    if abs(lam - refined) * 4.0 * e0 * e0 <= QCP_TILT_MAX * slope:
+        return first
+    return _adjugate_column(k, refined, floor)
+
+
+def _largest_root(c2: float, c1: float, c0: float, start: float) -> float | None:
+    """The largest root of ``λ⁴ + c2 λ² + c1 λ + c0`` (all roots real), by Newton from
+    ``start`` at or above it; None if it does not settle in ``NEWTON_STEPS``.
+
+    Above its largest root a real-rooted quartic is increasing and convex, so the
+    iteration falls monotonically onto it, and quadratically once near.
+    """
+    lam = start
+    for _ in range(NEWTON_STEPS):
+        lam2 = lam * lam
+        b = (lam2 + c2) * lam
+        a = b + c1
+        slope = 2.0 * lam2 * lam + b + a  # P'(λ)
+        if not slope > 0.0:  # a double root at the start, or NaN
+            return None
+        step = (a * lam + c0) / slope
+        lam -= step
+        # After a step this small the next would be about 1e-20·λ.
+        if abs(step) <= NEWTON_RTOL * lam:
+            return lam
+    return None
 
 
 def _adjugate_column(k: Horn, lam: float, floor: float) -> Quaternion | None:
