@@ -14,6 +14,11 @@ fiducials, one number, and that number is the *same* whichever fiducial is blame
 shift along the array's normal is therefore visible to the fit (weakly, in proportion
 to the fiducial's out-of-plane ``1 − leverage``) but can never be *named* by geometry;
 the filter's innovations (a jump of one fiducial against its own history) must do it.
+
+Cost: the tracker fits every frame, twice. A fit of up to ``SMALL_FIT_ROWS`` points runs
+in plain Python floats by Horn's quaternion method (``_fit_small``), about half the
+cost of the SVD's dozen small numpy calls; the SVD (``_kabsch``) stays the reference,
+and the answer wherever the quaternion's eigenvalue is not well separated.
 """
 
 from __future__ import annotations
