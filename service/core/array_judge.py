@@ -6,7 +6,11 @@ raw measurements names a shifted fiducial; on a still array the step test agains
 filter's past prediction (``occlusion.StepTest``) breaks geometric ties and catches
 shifts the fit cannot see (along a coplanar array's normal); ``occlusion.OcclusionLatch``
 adds hysteresis. The pose is then fitted to the trusted filtered positions and every
-untrusted fiducial (covered, missing, restarted) is reconstructed from it. See
+untrusted fiducial (covered, missing, restarted) is reconstructed from it, except that a
+covered fiducial gets the better estimates of ``covered`` (which do not inherit the
+pose's lever-arm error): on a still array its pre-cover position carried by the array's
+common displacement, which also clears it; otherwise its own shifted filter minus the
+step estimated over the cover. Both are fused with the reconstruction by covariance. See
 ``docs/robustness.md`` for the statistics, thresholds and measured behaviour.
 """
 

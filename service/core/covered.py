@@ -6,12 +6,13 @@ carries ~14× their error along the normal (``reconstruction_gain``; ``docs/robu
 A covered fiducial is still *seen*, shifted by a constant step ``b``, and before the
 cover its own filter knew where it was. Two estimates use that:
 
-* ``StillAnchor`` (still array): the fiducial's own filtered position from before the
-  cover (its filter had averaged hundreds of frames), carried along by the array's
-  *common* displacement since then (the mean displacement of the trusted fiducials, which
-  averages their errors instead of magnifying them). Rotation is neglected, which is what
-  "still" buys. Its measurement's residual against the anchor is ≈ ``b`` while covered
-  and ≈ 0 once the cover is off: a clearing test without the lever-arm error.
+* ``StillAnchor`` (still array): the fiducial's position from before the cover (the
+  mean of its measurements before the onset, found as a change point, fused with its
+  filter's state), carried along by the array's *common* displacement since then (the
+  mean displacement of the trusted fiducials, which averages their errors instead of
+  magnifying them). Rotation is neglected, which is what "still" buys. Its measurement's
+  residual against the anchor is ≈ ``b`` while covered and ≈ 0 once the cover is off: a
+  clearing test without the lever-arm error.
 * ``StepEstimate`` (any motion): ``b`` accumulated over the cover, each frame's
   observation weighted by its covariance (a measurement against the anchor, or the
   fiducial's own filtered position against the pose's reconstruction, whose covariance
@@ -126,7 +127,7 @@ class StillAnchor:
             return False
         onset = int(split[best])
         var_pre = self._r / onset
-        var_ref = std[0, row] ** 2
+        var_ref = np.maximum(std[0, row] ** 2, 1e-12)  # no division by a zero σ
         position = (mean_pre[best] / var_pre + p[0, row] / var_ref) / (1 / var_pre + 1 / var_ref)
         var_position = 1.0 / (1 / var_pre + 1 / var_ref)
         others_p = np.where(carriers[:, None], p[0], np.nan)
