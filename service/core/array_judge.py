@@ -159,6 +159,7 @@ class ArrayJudge:
         self._blend: dict[tuple[bytes, int], FloatArray] = {}
         self._gains: dict[tuple[bytes, int], tuple[FloatArray, FloatArray]] = {}
         self._steps_b: dict[int, StepEstimate] = {}
+        self._eye3 = np.eye(3)
         self._r_info = np.diag(1.0 / np.asarray(r_mm2, dtype=np.float64))
 
     def drop(self, rows: BoolArray) -> None:
@@ -319,7 +320,7 @@ class ArrayJudge:
             var = float((std * std).sum()) / std.size
             gain, info = self._gain(trusted, row)
             k_rec = var * (rotation @ gain @ rotation.T)
-            k_own = var * np.eye(3)
+            k_own = var * self._eye3
             step.add(own - rebuilt, rotation @ info @ rotation.T / var)
             known = step.value()
             if known is not None:
@@ -334,8 +335,15 @@ class ArrayJudge:
         The motion-adaptive filter says "moving" first; this also guards the other
         models, which never do.
         """
-        velocity = result.velocity_mm_s[trusted]
-        return bool((velocity * velocity).sum(axis=1).max(initial=0.0) < ANCHOR_SPEED_MM_S**2)
+        # Plain floats: four rows cost less than the numpy calls they would take.
+        limit = ANCHOR_SPEED_MM_S**2
+        return all(
+            vx * vx + vy * vy + vz * vz < limit
+            for (vx, vy, vz), used in zip(
+                result.velocity_mm_s.tolist(), trusted.tolist(), strict=True
+            )
+            if used
+        )
 
     def _gain(self, trusted: BoolArray, row: int) -> tuple[FloatArray, FloatArray]:
         """``reconstruction_gain`` K of ``row`` from the ``trusted`` rows and ``(K + I)⁻¹``,

@@ -205,12 +205,30 @@ class StepEstimate:
         """``b`` (3,) mm and its covariance (3, 3) mm², or None before any observation."""
         if not self._info.any():
             return None
-        cov: FloatArray = np.asarray(np.linalg.inv(self._info), dtype=np.float64)
+        cov = inv3(self._info)
         step: FloatArray = cov @ self._sum
         return step, cov
 
 
 def fuse(a_mm: FloatArray, a_cov: FloatArray, b_mm: FloatArray, b_cov: FloatArray) -> FloatArray:
     """Inverse-covariance fusion of two independent estimates, (3,) mm with (3, 3) mm²."""
-    fused: FloatArray = a_mm + a_cov @ np.linalg.solve(a_cov + b_cov, b_mm - a_mm)
+    fused: FloatArray = a_mm + a_cov @ (inv3(a_cov + b_cov) @ (b_mm - a_mm))
     return fused
+
+
+def inv3(m: FloatArray) -> FloatArray:
+    """Inverse of an invertible 3×3 matrix by its adjugate.
+
+    On plain floats: for one 3×3 matrix LAPACK's call overhead is several times the
+    arithmetic, and this runs a few times per frame while a fiducial is covered.
+    """
+    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    co_a, co_b, co_c = e * i - f * h, f * g - d * i, d * h - e * g
+    scale = 1.0 / (a * co_a + b * co_b + c * co_c)
+    return np.array(
+        [
+            [co_a * scale, (c * h - b * i) * scale, (b * f - c * e) * scale],
+            [co_b * scale, (a * i - c * g) * scale, (c * d - a * f) * scale],
+            [co_c * scale, (b * g - a * h) * scale, (a * e - b * d) * scale],
+        ]
+    )

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from kf_clients.sim.scenarios.paper import PAPER_GEOMETRY_MM
-from kf_service.core.covered import StepEstimate, StillAnchor, fuse, reconstruction_gain
+from kf_service.core.covered import StepEstimate, StillAnchor, fuse, inv3, reconstruction_gain
 from kf_service.core.geometry import rigid_fit_masked
 
 
@@ -134,3 +134,10 @@ def test_fuse_weights_by_covariance_per_direction() -> None:
     # a is precise along x only, b along z only: each wins its own direction.
     a_cov, b_cov = np.diag([1e-6, 1.0, 1.0]), np.diag([1.0, 1.0, 1e-6])
     np.testing.assert_allclose(fuse(a, a_cov, b, b_cov), [0.0, 0.5, 1.0], atol=1e-5)
+
+
+def test_inv3_is_the_inverse() -> None:
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        m = rng.normal(size=(3, 3)) + 3.0 * np.eye(3)
+        np.testing.assert_allclose(inv3(m) @ m, np.eye(3), atol=1e-12)
