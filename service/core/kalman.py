@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import NamedTuple, cast
 
 import numpy as np
@@ -56,6 +57,12 @@ IntArray = NDArray[np.intp]
 
 
 _UNINITIALISED = -1
+#: Relative agreement at which two *frozen* covariance groups are one. A group freezes
+#: once a step moves its covariance by less than ``MERGE_RTOL``, which leaves it within
+#: ``MERGE_RTOL / (1 − λ)`` of the steady state (λ the recursion's contraction per
+#: step: 1 − λ ≈ 0.008 for the paper's Q at 200 fps, so ~10⁻¹¹); two frozen groups
+#: at the same steady state agree to that, not to ``MERGE_RTOL``.
+FROZEN_MERGE_RTOL = 1e-10
 #: Distinct frame intervals whose (A, Q) blocks are kept.
 _BLOCK_CACHE_SIZE = 16
 #: Relative deviation from the reference frame interval below which an interval counts
@@ -140,16 +147,16 @@ class FilterBank:
         # and goes): building them costs more than a lookup.
         self._blocks: dict[float, Blocks] = {}
         self._all_live = n == 0
-        # The frozen step, once the single covariance has converged, and its std and S
-        # rows (read-only, handed out with every result).
+        # Per covariance group, where its next fused step comes from; and the rows of
+        # each group and the rows without a filter (rebuilt whenever groups change).
+        self._sources: list[_Source] = []
+        self._members: list[IntArray] = []
+        self._member_rows: list[list[int]] = []
+        self._dead: list[int] = list(range(n))
+        # The fast path of a single group with every filter live and its gain frozen:
+        # that step and its std and S rows (read-only, handed out with every result).
         self._steady: FusedStep | None = None
         self._steady_rows = (np.empty((n, 3)), np.empty((n, 3)))
-        # The shared start path this bank follows (see ``fused``), and its step on it;
-        # ``_path_pending``: every filter started on the last frame, so the next step
-        # may join one.
-        self._path: StartPath | None = None
-        self._path_step = 0
-        self._path_pending = False
         self._all_true = np.broadcast_to(True, (n,))
         self._all_false = np.broadcast_to(False, (n,))
         self._ones = np.ones((n, 1))
@@ -160,7 +167,6 @@ class FilterBank:
         """Forget the filters of ``rows``; they restart at their next measurement."""
         self.x[rows] = np.nan
         self.group[rows] = _UNINITIALISED
-        self._path, self._path_pending = None, False
         self._compact_groups()
         self._after_regroup()
 
@@ -197,8 +203,14 @@ class FilterBank:
                 return result
         elif self._all_live and self.pg.shape[0] == 1:
             # One covariance for every filter, not yet converged: the same single
-            # product, with this step's matrix built first (or replayed from the path).
+            # product, with this step's matrix built first (or replayed from a path).
             result = self._step_one_group(z_mm)
+            if result is not None:
+                return result
+        elif self.pg.shape[0]:
+            # Several groups, or rows without a filter: one product per group, as long
+            # as no group splits and nothing starts on this frame.
+            result = self._step_by_groups(z_mm)
             if result is not None:
                 return result
         return self._step_general(z_mm)
@@ -233,8 +245,10 @@ class FilterBank:
             self._blocks[dt_s] = Blocks.over(dt_s, self.noise)
         self._a, self._q = self._blocks[dt_s].a, self._blocks[dt_s].q
         self._dt_cached = dt_s
+        # Frozen steps and paths are for one interval; a group that has just started
+        # still joins the path of the interval it first updates at.
+        self._sources = [_Source(pending=source.pending) for source in self._sources]
         self._steady = None
-        self._path = None  # a path is for one interval
 
     def _advance_state(self, a: FloatArray) -> None:
         """``x ← A x`` for every filter, ``a`` (3, 3); the covariance is not touched."""
@@ -247,37 +261,131 @@ class FilterBank:
 
     def _step_one_group(self, z_mm: FloatArray) -> StepResult | None:
         """The fused step of a single-group bank before its gain froze, or None."""
-        p = self.pg[0]
-        blocks = self._blocks[self._dt_cached]
-        if self._path_pending:
-            self._path_pending = False
-            self._path = start_path(
-                self.noise, self.r_mm2, self.p0.diagonal(), self._dt_cached, blocks
-            )
-            self._path_step = 0
-        path = self._path
-        fused = (
-            FusedStep.out_of(p, self.r_mm2, blocks)
-            if path is None
-            else path.step(self._path_step, p)
-        )
+        fused = self._next_step(0)
         ones = self._ones
         result = self._step_fused(z_mm, fused, ones * fused.std_mm, ones * fused.s_mm2)
         if result is None:
             return None
         self.pg = fused.p_next[None]
-        self._path_step += 1
-        if fused.converged:
-            p_next = fused.p_next
-            frozen = (
-                FusedStep.out_of(p_next, self.r_mm2, blocks)
-                if path is None
-                else path.frozen(p_next)
+        self._took_step(0, fused)
+        return result
+
+    def _next_step(self, g: int) -> FusedStep:
+        """Group ``g``'s fused step for this frame: frozen, replayed or built."""
+        source = self._sources[g]
+        if source.frozen is not None:
+            return source.frozen
+        blocks = self._blocks[self._dt_cached]
+        if source.pending:
+            source.pending = False
+            source.path = start_path(
+                self.noise, self.r_mm2, self.p0.diagonal(), self._dt_cached, blocks
             )
+            source.step = 0
+        if source.path is not None:
+            return source.path.step(source.step, self.pg[g])
+        return FusedStep.out_of(self.pg[g], self.r_mm2, blocks)
+
+    def _took_step(self, g: int, fused: FusedStep) -> None:
+        """Group ``g`` updated by ``fused``: move along its path; freeze on convergence."""
+        source = self._sources[g]
+        if source.frozen is not None:
+            return
+        source.step += 1
+        if fused.converged:
+            path = source.path
+            p_next = fused.p_next
+            source.frozen = (
+                path.frozen(p_next)
+                if path is not None
+                else FusedStep.out_of(p_next, self.r_mm2, self._blocks[self._dt_cached])
+            )
+            self._refresh_steady()
+
+    def _refresh_steady(self) -> None:
+        """Set up the single-group frozen fast path if the bank is in that state."""
+        frozen = None
+        if self._all_live and len(self._sources) == 1:
+            frozen = self._sources[0].frozen
+        if frozen is self._steady:
+            return
+        self._steady = frozen
+        if frozen is not None:
+            ones = self._ones
             std_rows, s_rows = ones * frozen.std_mm, ones * frozen.s_mm2
             # Handed out with every later result: nobody may write into them.
             std_rows.flags.writeable = s_rows.flags.writeable = False
-            self._steady, self._steady_rows = frozen, (std_rows, s_rows)
+            self._steady_rows = (std_rows, s_rows)
+
+    def _step_by_groups(self, z_mm: FloatArray) -> StepResult | None:
+        """One product per covariance group, or None if the frame needs the general step.
+
+        Applies when every live group is wholly seen (it updates by its fused step) or
+        wholly unseen (it coasts), and no row without a filter is seen (nothing starts).
+        A fiducial missing for a while, or the two groups after one filter restarted,
+        are such frames, frame after frame.
+        """
+        seen = cast(list[bool], np.isfinite(z_mm).all(axis=1).tolist())
+        if any(seen[row] for row in self._dead):
+            return None
+        updating: list[bool] = []
+        for member in self._member_rows:
+            in_view = [seen[row] for row in member]
+            if all(in_view):
+                updating.append(True)
+            elif not any(in_view):
+                updating.append(False)
+            else:
+                return None  # the group splits
+        w = self._w
+        out = w.copy()  # rows without a filter keep their NaN state
+        n_groups = len(updating)
+        # Per group, then spread to rows by ``group`` (a row without a filter, -1,
+        # picks the extra last row: NaN).
+        std_g = np.full((n_groups + 1, 3), np.nan)
+        s_g = np.full((n_groups + 1, 3), np.nan)
+        pg = self.pg
+        changed = froze = False  # frozen groups leave their covariance as it is
+        blocks = self._blocks[self._dt_cached]
+        for g, (rows, updates) in enumerate(zip(self._members, updating, strict=True)):
+            if updates:
+                fused = self._next_step(g)
+                block = w[rows]
+                block[:, 9:12] = z_mm[rows]
+                out[rows] = block.dot(fused.g)
+                std_g[g], s_g[g] = fused.std_mm, fused.s_mm2
+                if self._sources[g].frozen is None:
+                    pg = pg if changed else pg.copy()
+                    pg[g], changed = fused.p_next, True
+                    self._took_step(g, fused)
+                    froze |= self._sources[g].frozen is not None
+            else:
+                # Coasting: x⁻ = A x, P⁻ = A P Aᵀ + Q, and the group leaves any path.
+                out[rows, :9] = w[rows, :9].dot(blocks.template[:9, :9])
+                pg = pg if changed else pg.copy()
+                pg[g], changed = blocks.a @ pg[g] @ blocks.a.T + blocks.q, True
+                std_g[g] = np.sqrt(pg[g][:, 0, 0])
+                self._sources[g] = _Source()
+        self._w = out
+        self.pg = pg
+        group = self.group
+        upd = np.array([*updating, False])[group]
+        y = np.where(upd[:, None], out[:, 12:15], np.nan)
+        s_rows = s_g[group]
+        result = StepResult(
+            out[:, 0:9:3],
+            out[:, 1:9:3],
+            std_g[group],
+            y,
+            s_rows,
+            _row_dot(y, y / s_rows),
+            upd,
+            self._all_false,
+        )
+        if froze:
+            # A group that has just converged may now equal another frozen one.
+            self._merge_groups()
+            self._after_regroup()
         return result
 
     def _step_fused(
@@ -319,8 +427,6 @@ class FilterBank:
     # -- any other step: missing fiducials, restarts, several covariance groups ----------
 
     def _step_general(self, z_mm: FloatArray) -> StepResult:
-        # Off any start path: its covariances no longer follow it.
-        self._path = None
         n, a, q = self.n, self._a, self._q
         # The last steady result handed out views of this buffer; updating it in place
         # would rewrite that result under its holder's feet.
@@ -350,16 +456,16 @@ class FilterBank:
             x += k_g[group] * innovation[:, :, None]
             s_rows = s_g[group]
             self.pg = pg_post
+            for source in self._sources:
+                source.advance(self)
             if pg_post.shape[0] > 1:
                 self._merge_groups()
-                self._after_regroup()
+            self._after_regroup()
             updated, started = seen, np.zeros(n, dtype=np.bool_)
         else:
             innovation, s_rows, updated, started = self._update_masked(
                 z_mm, seen, k_g, s_g, pg_post, pg_prior
             )
-            # Every filter started on this frame: the next steps may follow a start path.
-            self._path_pending = bool(started.all())
         # NIS = yᵀ S⁻¹ y  (S diagonal across axes; NaN where not updated)
         nis = _row_dot(innovation, innovation / s_rows)
 
@@ -447,6 +553,11 @@ class FilterBank:
                 # No group split (the usual case: the same fiducials missing frame after
                 # frame): each group keeps its rows, posterior or prior as its rows did.
                 self.pg = np.where(upd_g[:, None, None, None], pg_post, pg_prior)
+                for g, updated in enumerate(upd_g.tolist()):
+                    if updated:
+                        self._sources[g].advance(self)
+                    else:
+                        self._sources[g] = _Source()
                 # Only groups that update converge towards each other: with fewer than
                 # two, a merge cannot succeed, and skipping the check loses nothing.
                 if np.count_nonzero(upd_g) > 1:
@@ -465,6 +576,13 @@ class FilterBank:
         self.pg = candidates[used]
         self.group = np.full(self.n, _UNINITIALISED, dtype=np.intp)
         self.group[assigned] = inverse.reshape(-1)
+        sources = []
+        for u in used.tolist():
+            if u < n_groups:  # the rows of old group u that updated: its history goes on
+                sources.append(self._sources[u].advanced(self))
+            else:  # rows that coasted leave any path; started rows may join one
+                sources.append(_Source(pending=u == 2 * n_groups))
+        self._sources = sources
         self._merge_groups()
         self._after_regroup()
 
@@ -477,7 +595,11 @@ class FilterBank:
         scale = np.abs(flat).max(axis=1)
         # Compare every group with every other; G is small (≤ N, usually 1–3).
         diff = np.abs(flat[:, None, :] - flat[None, :, :]).max(axis=2)
-        close = diff <= MERGE_RTOL * scale[:, None]
+        # Frozen groups no longer move: two of them sit at the same steady state to the
+        # distance their convergence test leaves, and merge at that looser tolerance.
+        frozen = np.array([source.frozen is not None for source in self._sources])
+        rtol = np.where(frozen[:, None] & frozen[None, :], FROZEN_MERGE_RTOL, MERGE_RTOL)
+        close = diff <= rtol * scale[:, None]
         first_equal = close.argmax(axis=1)  # the first group equal to each one
         if (first_equal == np.arange(n_groups)).all():
             return
@@ -493,8 +615,53 @@ class FilterBank:
             return
         self.pg = self.pg[used]
         self.group[live] = inverse.reshape(-1)
+        self._sources = [self._sources[u] for u in used.tolist()]
 
     def _after_regroup(self) -> None:
-        self._all_live = bool((self.group != _UNINITIALISED).all())
-        if not self._all_live or self.pg.shape[0] != 1:
-            self._steady = None
+        """Refresh what is derived from ``group``: liveness, members, the fast path."""
+        group: list[int] = self.group.tolist()
+        self._all_live = _UNINITIALISED not in group
+        members: list[list[int]] = [[] for _ in self._sources]
+        self._dead = []
+        for row, g in enumerate(group):
+            (self._dead if g == _UNINITIALISED else members[g]).append(row)
+        self._member_rows = members
+        self._members = [np.array(rows, dtype=np.intp) for rows in members]
+        self._refresh_steady()
+
+
+@dataclass(slots=True)
+class _Source:
+    """Where a covariance group's next fused step comes from.
+
+    ``frozen``: its covariance has converged and every step is this one. ``path`` and
+    ``step``: it follows a shared start path (``fused.start_path``) at that step.
+    ``pending``: it started on the last frame and joins the start path of the interval
+    it first updates at. None of these: each step is built from its covariance.
+    """
+
+    path: StartPath | None = None
+    step: int = 0
+    frozen: FusedStep | None = None
+    pending: bool = False
+
+    def advance(self, bank: FilterBank) -> None:
+        """The group took a general (exact) step with every row updated."""
+        if self.pending:
+            self.pending = False
+            self.path = start_path(
+                bank.noise,
+                bank.r_mm2,
+                bank.p0.diagonal(),
+                bank.covariance_interval_s,
+                bank._blocks[bank.covariance_interval_s],
+            )
+            self.step = 1
+        elif self.path is not None:
+            self.step += 1
+
+    def advanced(self, bank: FilterBank) -> _Source:
+        """A copy of this source, advanced by one updated step."""
+        copy = _Source(self.path, self.step, self.frozen, self.pending)
+        copy.advance(bank)
+        return copy

@@ -47,7 +47,7 @@ def test_a_second_bank_replays_the_start_path_and_is_still_the_textbook_filter()
     first = FilterBank(4, noise, R_MM2)
     for z in still_frames(1, 4, 600):
         first.step(z, DT_S)
-    path = first._path
+    path = first._sources[0].path
     assert path is not None and len(path._steps) == 599  # every step after the start
     second = FilterBank(3, noise, R_MM2)
     textbook = [TextbookFilter(noise, R_MM2, (1.0, 1.0, 1.0)) for _ in range(3)]
@@ -58,31 +58,33 @@ def test_a_second_bank_replays_the_start_path_and_is_still_the_textbook_filter()
             filt.step(z[i], DT_S)
             worst = max(worst, float(np.abs(result.position_mm[i] - filt.position_mm).max()))
             np.testing.assert_allclose(result.std_mm[i], filt.std_mm, rtol=1e-12)
-    assert second._path is path and len(path._steps) == 599  # replayed, nothing built
+    assert second._sources[0].path is path and len(path._steps) == 599  # replayed only
     assert worst < 1e-9
 
 
-def test_a_bank_leaves_the_path_when_a_fiducial_is_missed_and_rejoins_after_a_restart() -> None:
+def groups_of(bank: FilterBank) -> list[list[int]]:
+    return [np.flatnonzero(bank.group == g).tolist() for g in range(bank.pg.shape[0])]
+
+
+def test_groups_keep_their_paths_through_a_miss_and_a_restart_joins_the_start_path() -> None:
     noise = PaperNoise(4.1e-6)
     bank = FilterBank(3, noise, R_MM2)
+    path = start_path(noise, bank.r_mm2, bank.p0.diagonal(), DT_S, Blocks.over(DT_S, noise))
     z = still_frames(3, 3, 300)
     for frame in z[:100]:
         bank.step(frame, DT_S)
-    assert bank._path is not None
+    assert bank._sources[0].path is path and bank._sources[0].step == 99
     missing = z[100].copy()
     missing[1] = np.nan
     bank.step(missing, DT_S)
-    assert bank._path is None
-    for frame in z[101:150]:
-        bank.step(frame, DT_S)
-    assert bank._path is None  # its covariance groups no longer follow any start
-    bank.reset(np.array([True, False, False]))
-    bank.step(z[150], DT_S)
-    bank.step(z[151], DT_S)
-    assert bank._path is None  # one filter restarted: not a start of the whole bank
-    bank.reset(np.ones(3, dtype=bool))
-    bank.step(z[152], DT_S)
-    bank.step(z[153], DT_S)
-    assert bank._path is start_path(
-        noise, bank.r_mm2, bank.p0.diagonal(), DT_S, Blocks.over(DT_S, noise)
-    )
+    # The seen fiducials go on along the path; the one that coasted leaves it.
+    assert groups_of(bank) == [[0, 2], [1]]
+    assert bank._sources[0].path is path and bank._sources[0].step == 100
+    assert bank._sources[1].path is None
+    # One filter restarts: alone, it follows the same start path from its beginning.
+    bank.reset(np.array([False, True, False]))
+    bank.step(z[101], DT_S)  # row 1 starts
+    bank.step(z[102], DT_S)
+    assert groups_of(bank) == [[0, 2], [1]]
+    assert bank._sources[1].path is path and bank._sources[1].step == 1
+    assert bank._sources[0].step == 102

@@ -84,15 +84,17 @@ def covariance_9(bank: FilterBank, i: int) -> FloatArray:
 
 
 class PathCounter:
-    """Counts the bank's frozen-gain steps and group merges by wrapping its private
-    methods."""
+    """Counts the bank's frozen-gain steps, per-group steps and group merges by
+    wrapping its private methods."""
 
     def __init__(self, bank: FilterBank) -> None:
         self.steady_steps = 0
+        self.group_steps = 0
         self.left_steady = 0
         self.merges = 0
         self.max_groups = 0
         step, fused, merge = bank.step, bank._step_fused, bank._merge_groups
+        by_groups = bank._step_by_groups
 
         def counted_step(z: FloatArray, dt_s: float) -> object:
             was_steady = bank._steady is not None
@@ -106,6 +108,11 @@ class PathCounter:
             self.steady_steps += frozen and result is not None
             return result
 
+        def counted_by_groups(z: FloatArray) -> object:
+            result = by_groups(z)
+            self.group_steps += result is not None
+            return result
+
         def counted_merge() -> None:
             before = bank.pg.shape[0]
             self.max_groups = max(self.max_groups, before)
@@ -115,6 +122,7 @@ class PathCounter:
         bank.step = counted_step  # type: ignore[method-assign,assignment]
         bank._step_fused = counted_fused  # type: ignore[method-assign,assignment]
         bank._merge_groups = counted_merge  # type: ignore[method-assign]
+        bank._step_by_groups = counted_by_groups  # type: ignore[method-assign,assignment]
 
 
 def relative_error(a: FloatArray, b: FloatArray, floor: float = 1.0) -> float:
@@ -193,6 +201,7 @@ def test_bank_matches_textbook_filter(model: str, seed: int) -> None:
     assert paths.max_groups >= 3
     assert paths.merges >= 1
     assert paths.steady_steps >= 100
+    assert paths.group_steps >= 50  # one product per group: misses, coasting, restarts
     assert paths.left_steady >= (3 if model == "white_jerk" else 1)
     if model == "white_jerk":
         assert bank._steady is not None, "the gain should have refrozen after each event"
