@@ -30,7 +30,8 @@ from kf_clients.sim.scenarios.base import Scenario
 from kf_service.assembly import build_tracker
 from kf_service.config import ArrayConfig, FilterConfig, ServiceConfig
 from kf_service.core import FilterBank, PaperNoise
-from kf_service.core.covered import reconstruction_gain
+from kf_service.core.covered import fuse, reconstruction_gain
+from kf_service.core.geometry import RigidFitter
 from kf_service.core.tracker import ArrayTracker, FiducialStatus, TrackResult
 
 BURN_IN = paper.BURN_IN_FRAMES
@@ -144,6 +145,34 @@ def missing_rms(fid: int, seeds: range, geometry_mm: np.ndarray | None = None) -
         assert (status == FiducialStatus.RECONSTRUCTED).all()
         err = np.linalg.norm(positions(results) - sc.truth_mm, axis=2)[first:end, fid - 1]
         sq.extend((err**2).tolist())
+    return float(np.sqrt(np.mean(sq)))
+
+
+def covered_bound_rms(fid: int, seeds: range) -> float:
+    """What a covered fiducial on a hand-held array could be at best, RMS mm.
+
+    Its step ``b`` known exactly (the cover-long mean of raw − truth): its own filter's
+    (shifted) output minus ``b``, fused with the reconstruction from the others' filtered
+    positions (covariances σ²·I and σ²·K). Any causal estimate must also *estimate* b.
+    The filters are the default's without geometry, which is what the judge receives.
+    """
+    sq: list[float] = []
+    row = fid - 1
+    for seed in seeds:
+        sc = occlusion.generate(seed, fiducial=fid, moving=True)
+        _, first, end = sc.events[0]
+        step = (sc.raw_mm[first + 1 : end, row] - sc.truth_mm[first + 1 : end, row]).mean(axis=0)
+        filtered = positions(run(build_tracker(config({}, None), "x", [1, 2, 3, 4]), sc))
+        others = np.arange(4) != row
+        gain = reconstruction_gain(sc.geometry_mm, others, row)
+        fitter = RigidFitter(sc.geometry_mm)
+        for k in range(first + 25, end):  # about when the judge raises it
+            fit = fitter.fit(filtered[k], others)
+            assert fit is not None
+            rebuilt = fit.rotation @ sc.geometry_mm[row] + fit.translation_mm
+            k_rec = fit.rotation @ gain @ fit.rotation.T
+            best = fuse(filtered[k, row] - step, np.eye(3), rebuilt, k_rec)
+            sq.append(float(((best - sc.truth_mm[k, row]) ** 2).sum()))
     return float(np.sqrt(np.mean(sq)))
 
 
@@ -273,7 +302,14 @@ def main() -> None:
             (f"missing fiducial {fid}, 2 s hand-held", f"RMS {missing_rms(fid, seeds):.3f} mm")
         )
 
-    # What the geometry allows: the lever-arm gain, and the same cases on a tetrahedron.
+    # What the geometry allows: the best a covered fiducial could be if its step were
+    # known, the lever-arm gain, and the same cases on a tetrahedron.
+    rows.append(
+        (
+            "bound, covered hand-held, step known",
+            ", ".join(f"{fid} {covered_bound_rms(fid, seeds):.3f}" for fid in (1, 2, 3, 4)) + " mm",
+        )
+    )
     rows.append(("lever-arm gain √tr K, paper array", lever_arm_gains(paper.PAPER_GEOMETRY_MM)))
     rows.append(("lever-arm gain √tr K, tetrahedron", lever_arm_gains(TETRAHEDRON_MM)))
     for fid in (1, 2, 3, 4):
