@@ -5,7 +5,11 @@ build a FilteredFrame-shaped copy, encode it) as the baseline, and the daemon's 
 (decode, ``ArrayPipeline.on_frame``, encode) with the operating-room default, with and
 without a configured array geometry. Each is split into the first 20 s of a stream
 (frames 100–3900: the paper-Q still filter has not frozen its gain yet) and the rest
-(frames 4100–8000). Prints median and p99 in µs and the ratio to the baseline.
+(frames 4100–8000). The first 20 s are timed twice: for the first stream of a
+configuration, which builds the covariance path that banks share
+(``kf_service.core.fused``), and for a second stream, which replays it (an array that
+enters the view later, a restart). Prints median and p99 in µs and the ratio to the
+baseline.
 
     python benchmarks/frame_cost.py
 """
@@ -22,6 +26,7 @@ from relay import relayed  # benchmarks/, beside this script
 
 from kf_service.assembly import build_tracker
 from kf_service.config import ArrayConfig, ServiceConfig
+from kf_service.core import fused
 from kf_service.pipeline import ArrayPipeline
 from kf_service.wire import RAW_DECODER, RawFiducial, RawFrame, encode
 
@@ -97,8 +102,14 @@ def main() -> None:
     print("|---|---|---:|---:|---:|")
     print(f"| bare relay (baseline) | all | {base_median:.0f} | {base_p99:.0f} | 1.0× |")
     for label, geometry in (("service, no geometry", False), ("service, with geometry", True)):
-        times = timings_us(service_work(geometry), frames)
-        for part, window in (("first 20 s", COLD), ("after 20 s", WARM)):
+        fused.forget_paths()  # each configuration's first stream builds its own path
+        first = timings_us(service_work(geometry), frames)
+        second = timings_us(service_work(geometry), frames[: COLD.stop])
+        for part, times, window in (
+            ("first 20 s, first stream", first, COLD),
+            ("first 20 s, later stream", second, COLD),
+            ("after 20 s", first, WARM),
+        ):
             median, p99 = median_p99(times[window])
             print(f"| {label} | {part} | {median:.0f} | {p99:.0f} | {median / base_median:.1f}× |")
 

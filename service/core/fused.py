@@ -177,3 +177,8 @@ def start_path(
             _paths.clear()  # banks that hold a path keep it; new ones start afresh
         path = _paths.setdefault(key, StartPath(r_mm2, blocks))
     return path
+
+
+def forget_paths() -> None:
+    """Drop every memoised start path (benchmarks time a first stream with it)."""
+    _paths.clear()
