@@ -125,6 +125,26 @@ class WindowMean:
         return mean
 
 
+#: The soft threshold on the common displacement, in units of its own noise: a common
+#: median within 2.5 σ of zero is treated as noise (2.5 σ is exceeded by chance on 1.2 %
+#: of the frames per axis, and then only the excess is removed).
+COMMON_SHRINK = 2.5
+
+#: A fiducial whose window mean departs from its own prediction by more than this (χ²,
+#: 3 dof; exceeded by chance with probability 1.1·10⁻³) has moved; if one does besides
+#: the loudest, the array is moving and the step test abstains.
+MOVED_LEVEL = 16.0
+
+#: Variance of the median of ``m`` independent unit normals (Monte Carlo, 4·10⁵ draws);
+#: larger sets use the asymptotic ``π / (2m)``. The test needs at least three rows.
+_MEDIAN_VARIANCE = {3: 0.449, 4: 0.298}
+
+
+def _median_variance_factor(m: int) -> float:
+    """Variance of the median of ``m`` unit normals (the mean of the middle two for even m)."""
+    return _MEDIAN_VARIANCE.get(m, math.pi / (2.0 * m))
+
+
 class StepTest:
     """Windowed step test of each fiducial against the filter's own past prediction.
 
@@ -132,10 +152,23 @@ class StepTest:
     filter follows the step and the innovations shrink. This test instead compares the
     mean of the last ``W`` measurements with what the filter predicted for them from
     its state *before* the window (position and velocity ``W`` frames ago), so the
-    filter's adaptation inside the window does not hide the step. The array's common
-    displacement (per-axis median over fiducials) is removed, so a slow drift of the
-    whole array is not a step of one fiducial. The statistic is
-    ``Σ_axes (dᵢ − median d)² / (R/W + σ_ref²)``: about χ², 3 dof, with no step.
+    filter's adaptation inside the window does not hide the step. With ``dᵢ`` that
+    difference for fiducial ``i`` (mm, per axis) and ``vᵢ = R/nᵢ + σ_ref,i²`` its
+    variance (``nᵢ`` frames in the window, ``σ_ref`` the filter's 1-σ at the reference),
+    the statistic is ``Σ_axes (dᵢ − c)² / vᵢ``: χ², 3 dof, with no step.
+
+    ``c`` is the array's common displacement, so that a slow drift of the whole array
+    is not read as a step of one fiducial: the per-axis median of ``d`` over fiducials,
+    *shrunk towards zero* by ``COMMON_SHRINK`` times its own noise (a soft threshold).
+    Subtracting the raw median would add the median's noise (``0.30·v`` for four
+    fiducials) to the covered fiducial's, which a 0.3 mm step along the noisiest axis
+    cannot afford; the soft threshold keeps a common displacement that is within noise
+    and removes the rest of a larger one.
+
+    The test assumes a still array: one fiducial moved against its own past, the others
+    did not. When a second fiducial's raw ``dᵢ`` (nothing removed) exceeds
+    ``MOVED_LEVEL``, the array itself is moving — at a reach onset a tilt can leave one
+    far fiducial alone once the common part is removed — and the test abstains (NaN).
 
     Args:
         n: fiducials.
@@ -146,7 +179,6 @@ class StepTest:
     def __init__(self, n: int, window: int, r_mm2: FloatArray) -> None:
         self.window = window
         self._r = np.asarray(r_mm2, dtype=np.float64)
-        self._r_per_window = self._r / window  # R/W, the measurement part of the variance
         self._z = WindowMean(n, window)
         self._past = np.full((window + 1, n, 3, 3), np.nan)  # position, velocity, std
         self._k = 0
@@ -172,10 +204,18 @@ class StepTest:
         self._past[:, rows] = np.nan
 
     def statistic(self, dt_s: float) -> FloatArray:
-        """The step statistic per fiducial, (N,); NaN where the window is not full."""
+        """The step statistic per fiducial, (N,).
+
+        NaN for a fiducial whose window holds fewer than ``W/2`` frames, and for all of
+        them when fewer than three have a statistic or the array itself moved.
+        """
         w = self.window
         ref = self._past[(self._k + 1) % (w + 1)]  # the oldest: the state before the window
-        full = self._z.count >= w - 3  # a few gated frames (spikes) are allowed
+        count = self._z.count
+        # Frames the spike gate held back are skipped: a step trips it for a frame or two,
+        # and again whenever its NIS comes back across the gate, so a covered fiducial
+        # must not lose its own statistic for that. Half a window still measures it.
+        full = count >= w // 2
         # The window's measurements were taken 1 … W frames after the reference, so the
         # prediction of their mean is p_ref + v_ref · dt · (W + 1) / 2.
         d = self._z.mean() - (ref[:, 0] + ref[:, 1] * (dt_s * (w + 1) / 2.0))
@@ -185,12 +225,27 @@ class StepTest:
         m = int(ok.sum())
         if m < 3:
             return np.full(d.shape[0], np.nan)
+        # The window mean's variance (R over the frames it holds) and the reference's.
+        var = self._r / np.maximum(count, 1.0)[:, None] + ref[:, 2] ** 2
         # Per-axis median over fiducials (sorting a few rows beats np.median's overhead);
         # with every row usable there is nothing to select (boolean indexing copies).
-        ranked = np.sort(d if m == d.shape[0] else d[ok], axis=0)
-        common = ranked[m // 2] if m % 2 else 0.5 * (ranked[m // 2 - 1] + ranked[m // 2])
-        var = self._r_per_window + ref[:, 2] ** 2
+        every = m == d.shape[0]
+        ranked = np.sort(d if every else d[ok], axis=0)
+        median = ranked[m // 2] if m % 2 else 0.5 * (ranked[m // 2 - 1] + ranked[m // 2])
+        # The median's own noise, per axis, from the usable rows' mean variance.
+        noise = np.sqrt(_median_variance_factor(m) * (var if every else var[ok]).mean(axis=0))
+        common = np.sign(median) * np.maximum(np.abs(median) - COMMON_SHRINK * noise, 0.0)
         stat: FloatArray = np.sum((d - common) ** 2 / var, axis=1)
+        # The premise of the test is a still array: one fiducial moved against its own
+        # past, the others did not. A second fiducial that moved against its own past
+        # (before any common part is removed) means the array itself is moving, as at
+        # the onset of a reach, where a tilt can leave one fiducial alone after the
+        # common part is removed; the test then abstains.
+        raw = np.sum(d**2 / var, axis=1)
+        if not every:
+            raw = np.where(ok, raw, 0.0)
+        if np.sort(raw)[-2] > MOVED_LEVEL:
+            return np.full(d.shape[0], np.nan)
         return stat
 
 

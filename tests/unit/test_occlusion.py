@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from kf_service.core.occlusion import (
     LatchSettings,
@@ -12,6 +13,8 @@ from kf_service.core.occlusion import (
     WindowMean,
     nis_gate,
 )
+
+FloatArray = NDArray[np.float64]
 
 
 def test_gate_rejects_one_spiking_fiducial() -> None:
@@ -43,19 +46,82 @@ def test_window_mean_skips_missing_rows_and_forgets_old_frames() -> None:
     assert np.isnan(w.mean()[0]).all()
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_step_statistic_is_about_chi2_3_without_a_step(seed: int) -> None:
+R_PAPER = np.array([0.0225, 0.0225, 0.0441])  # the paper's noise, mm² per axis
+
+
+def _still_stream(
+    seed: int, frames: int, step_from: int | None = None, step_mm: FloatArray | None = None
+) -> FloatArray:
+    """Step statistics of four still fiducials whose filter knows the truth, (frames, 4).
+
+    The truth is 0; fiducial 1 (row 1) is shifted by ``step_mm`` from ``step_from`` on.
+    """
     rng = np.random.default_rng(seed)
-    r = np.array([0.0225, 0.0225, 0.0441])
-    test = StepTest(4, 20, r)
+    test = StepTest(4, 20, R_PAPER)
     zero = np.zeros((4, 3))
-    stats = []
-    for k in range(2000):
-        test.push(rng.normal(size=(4, 3)) * np.sqrt(r), zero, zero, zero + 1e-6)
-        if k >= 21 and k % 21 == 0:  # non-overlapping windows
-            stats.append(test.statistic(0.005))
-    # The median removal takes some variance out: a little under 3 dof on average.
-    assert 2.0 < float(np.mean(stats)) < 3.2
+    out = np.empty((frames, 4))
+    for k in range(frames):
+        z = rng.normal(size=(4, 3)) * np.sqrt(R_PAPER)
+        if step_from is not None and step_mm is not None and k >= step_from:
+            z[1] += step_mm
+        test.push(z, zero, zero, zero + 1e-6)
+        out[k] = test.statistic(0.005)
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_step_statistic_is_chi2_3_without_a_step(seed: int) -> None:
+    stats = _still_stream(seed, 20_000)[21::21].ravel()  # non-overlapping windows
+    # A common displacement within noise is not subtracted, so nothing of a fiducial's
+    # own noise is taken out with it: mean 3 (χ², 3 dof; ±0.04 for 3 800 values) ...
+    assert 2.85 < float(np.mean(stats)) < 3.15
+    # ... and the tail the raise level is read on: 1 % above χ²₃'s 99 % point, 11.34.
+    assert 0.006 < float(np.mean(stats > 11.34)) < 0.014
+
+
+def test_a_0_3_mm_step_along_the_noisiest_axis_has_its_full_noncentrality() -> None:
+    # One window entirely inside a 0.3 mm step along z (σ = 0.21 mm): non-centrality
+    # λ = W·b²/σ² = 20 · 0.09 / 0.0441 = 40.8, so P(statistic > 30) = 0.86 (χ²₃(λ)).
+    # A hard median subtraction would add the median's noise (0.30 σ²/W) to the step's,
+    # and the common-drift tests below show what the soft threshold still removes.
+    first = 40
+    at_full: list[float] = []
+    others: list[float] = []
+    for seed in range(200):
+        stats = _still_stream(seed, first + 20, first, np.array([0.0, 0.0, 0.3]))
+        at_full.append(float(stats[first + 19, 1]))
+        others.append(float(np.delete(stats[first + 19], 1).max()))
+    assert 0.79 < float(np.mean(np.array(at_full) > 30.0)) < 0.93
+    # The others stay below the clearing level (the judge names one only while they do).
+    assert float(np.mean(np.array(others) < 12.0)) > 0.9
+
+
+def _after_shifts(shifts_mm: FloatArray, seed: int = 7) -> FloatArray:
+    """The statistic 20 frames after the four fiducials moved by ``shifts_mm`` (4, 3)."""
+    rng = np.random.default_rng(seed)
+    test = StepTest(4, 20, R_PAPER)
+    zero = np.zeros((4, 3))
+    for k in range(60):
+        z = rng.normal(size=(4, 3)) * np.sqrt(R_PAPER)
+        if k >= 40:
+            z += shifts_mm
+        test.push(z, zero, zero, zero + 1e-6)
+    return test.statistic(0.005)
+
+
+def test_a_moving_array_makes_the_test_abstain() -> None:
+    # The whole array jumps: without any removal each statistic would be ≈ 20·16.8 ≈ 340.
+    assert np.isnan(_after_shifts(np.tile([0.4, -0.3, 0.5], (4, 1)))).all()
+    # A tilt about an axis near fiducials 3 and 4: fiducial 1 moves most, 2 a little,
+    # so that removing the common part would leave 1 alone; 2 moving against its own
+    # past (raw statistic ≈ 20·0.0625/0.0441 ≈ 28 > MOVED_LEVEL) gives it away.
+    tilt = np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 0.25], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    assert np.isnan(_after_shifts(tilt)).all()
+    # One fiducial alone: the others did not move, so the test speaks.
+    alone = np.zeros((4, 3))
+    alone[0, 2] = 0.5
+    stats = _after_shifts(alone)
+    assert stats[0] > 60.0 and np.delete(stats, 0).max() < 12.0
 
 
 def test_step_test_sees_a_step_on_one_fiducial_and_not_a_common_drift() -> None:
