@@ -46,6 +46,8 @@ SMALL_FIT_ROWS = 8
 
 #: ``_fit_small`` answers only when the gap between the two largest eigenvalues of
 #: Horn's matrix is at least this fraction of its scale ``E₀``; below it the SVD does.
+#: At the limit both still agree to about 1e-11 (rotation entries; mm for the rest);
+#: the paper's array has a gap of 4 % of ``E₀``, its three-point subsets 0.8 % or more.
 QCP_GAP_RTOL = 1e-3
 
 #: Newton–Raphson on Horn's characteristic quartic: the most steps, and the relative
