@@ -40,8 +40,8 @@ WIDTH = 18
 #: Longest start path kept (steps); beyond it, banks build their own steps. The paper's
 #: Q converges in ~4000 steps at 200 fps; 12 000 is a minute at 200 fps.
 MAX_PATH_STEPS = 12_000
-#: Distinct configurations whose start paths are kept (each path is ~3 KB per step).
-_MAX_PATHS = 8
+#: Start paths kept: (configuration, interval) pairs, ~0.6 KB per step each.
+_MAX_PATHS = 16
 
 # Where the per-axis parts sit in the fused matrix, as flat indices: the state block of
 # axis ``i`` is rows and columns 3i..3i+2, its measurement row is 9 + i.
@@ -82,8 +82,38 @@ class Blocks(NamedTuple):
         return Blocks(a, noise.q_block(dt_s), template)
 
 
+class Gain(NamedTuple):
+    """What one step out of a posterior covariance ``P`` is, before its matrix is laid out.
+
+    Attributes:
+        k: the gain per axis, (3, 3): axis × ``[p, v, a]``.
+        s_mm2: the innovation variance per axis, (3,), mm².
+        p_next: the posterior covariance after the step, per axis, (3, 3, 3).
+        converged: the step moved the covariance by less than ``MERGE_RTOL``.
+    """
+
+    k: FloatArray
+    s_mm2: FloatArray
+    p_next: FloatArray
+    converged: bool
+
+    @staticmethod
+    def out_of(p: FloatArray, r_mm2: FloatArray, blocks: Blocks) -> Gain:
+        """The step out of the per-axis posterior ``p`` (3, 3, 3); ``r_mm2`` is (3,)."""
+        a = blocks.a
+        # P⁻ = A P Aᵀ + Q
+        p_prior = np.matmul(np.matmul(a, p), a.T) + blocks.q
+        # S = H P⁻ Hᵀ + R   (scalar per axis)
+        s = p_prior[:, 0, 0] + r_mm2
+        # K = P⁻ Hᵀ S⁻¹    (a 3-vector per axis)
+        k = p_prior[:, :, 0] / s[:, None]
+        # P = (I − K H) P⁻ = P⁻ − K (H P⁻)
+        p_next = p_prior - k[:, :, None] * p_prior[:, None, 0, :]
+        return Gain(k, s, p_next, has_converged(p, p_next))
+
+
 class FusedStep(NamedTuple):
-    """One step of a single-covariance bank, out of one posterior covariance.
+    """One step of a single-covariance bank, laid out as one matrix.
 
     Attributes:
         g: ``[x | z | · | ·] · g = [x_k | 0 | y | S⁻¹ y]`` row by row, (18, 18).
@@ -102,15 +132,12 @@ class FusedStep(NamedTuple):
     @staticmethod
     def out_of(p: FloatArray, r_mm2: FloatArray, blocks: Blocks) -> FusedStep:
         """The step out of the per-axis posterior ``p`` (3, 3, 3); ``r_mm2`` is (3,)."""
-        a = blocks.a
-        # P⁻ = A P Aᵀ + Q
-        p_prior = np.matmul(np.matmul(a, p), a.T) + blocks.q
-        # S = H P⁻ Hᵀ + R   (scalar per axis)
-        s = p_prior[:, 0, 0] + r_mm2
-        # K = P⁻ Hᵀ S⁻¹    (a 3-vector per axis)
-        k = p_prior[:, :, 0] / s[:, None]
-        # P = (I − K H) P⁻ = P⁻ − K (H P⁻)
-        p_next = p_prior - k[:, :, None] * p_prior[:, None, 0, :]
+        return FusedStep.of(Gain.out_of(p, r_mm2, blocks), blocks)
+
+    @staticmethod
+    def of(gain: Gain, blocks: Blocks) -> FusedStep:
+        """``gain`` laid out for ``blocks``' interval."""
+        a, k, s = blocks.a, gain.k, gain.s_mm2
         g = blocks.template.copy()
         flat = g.reshape(-1)  # a view: the copy is contiguous
         # x_k = (I − K H) A x + K z: the state block is Aᵀ − (H A)ᵀ Kᵀ per axis
@@ -118,35 +145,39 @@ class FusedStep(NamedTuple):
         flat[_GAIN_ROWS] = k.ravel()
         # S⁻¹ y beside y
         g[:, 15:] = blocks.template[:, 12:15] / s
-        return FusedStep(g, p_next, np.sqrt(p_next[:, 0, 0]), s, has_converged(p, p_next))
+        return FusedStep(g, gain.p_next, np.sqrt(gain.p_next[:, 0, 0]), s, gain.converged)
 
 
 class StartPath:
     """The shared covariance path of banks whose filters all started on one frame.
 
-    ``step(j, p)`` is the step out of ``P_j`` (``P_0`` = the configured ``P0``): built
-    from ``p`` (the caller's own ``P_j``, equal to the path's) by the first bank to get
-    there, replayed to the others. ``frozen`` is the step every bank keeps once the path
-    has converged. Safe to share between threads: entries are only ever added, with
-    ``dict.setdefault`` (atomic), so two banks racing to build step ``j`` both get the
-    one that was stored first, and the two are equal anyway.
+    ``step(j, p)`` is the step out of ``P_j`` (``P_0`` = the configured ``P0``): its gain
+    computed from ``p`` (the caller's own ``P_j``, equal to the path's) by the first
+    bank to get there, kept, and laid out again for the others (the gain is a tenth of
+    the matrix's size; laying it out costs a fifth of computing it). ``frozen`` is the
+    step every bank keeps once the path has converged. Safe to share between threads:
+    gains are only ever added, with ``dict.setdefault`` (atomic), so two banks racing to
+    build step ``j`` both get the one that was stored first, and the two are equal.
     """
 
     def __init__(self, r_mm2: FloatArray, blocks: Blocks) -> None:
         self._r_mm2 = r_mm2
         self._blocks = blocks
-        self._steps: dict[int, FusedStep] = {}
+        self._gains: dict[int, Gain] = {}
         self._frozen: dict[int, FusedStep] = {}
 
     def step(self, j: int, p: FloatArray) -> FusedStep:
         """The step out of ``P_j``; ``p`` is ``P_j`` per axis (3, 3, 3)."""
-        found = self._steps.get(j)
-        if found is not None:
-            return found
-        built = FusedStep.out_of(p, self._r_mm2, self._blocks)
-        if j >= MAX_PATH_STEPS:
-            return built
-        return self._steps.setdefault(j, built)
+        gain = self._gains.get(j)
+        if gain is None:
+            gain = Gain.out_of(p, self._r_mm2, self._blocks)
+            if j < MAX_PATH_STEPS:
+                gain = self._gains.setdefault(j, gain)
+        return FusedStep.of(gain, self._blocks)
+
+    def __len__(self) -> int:
+        """Steps stored."""
+        return len(self._gains)
 
     def frozen(self, p: FloatArray) -> FusedStep:
         """The step of every frame after convergence, out of the converged ``p``."""
@@ -164,8 +195,11 @@ def start_path(
 ) -> StartPath | None:
     """The start path of ``(noise, R, P0, dt)`` (``blocks`` are those of ``dt_s``).
 
-    None for a noise model that cannot be a dictionary key (the bank then builds every
-    step itself).
+    Banks share a path only at the very same reference interval: a stream with a
+    constant frame interval then stays the exact filter. (A bank keeps its reference
+    across restarts, so the motion-adaptive filter's still bank, restarted after every
+    reach, replays its own path even when the tracker's timestamps jitter.) None for a
+    noise model that cannot be a dictionary key: the bank then builds every step.
     """
     key = (noise, tuple(r_mm2.tolist()), tuple(p0_diag.tolist()), dt_s)
     try:

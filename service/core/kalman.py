@@ -57,6 +57,10 @@ IntArray = NDArray[np.intp]
 
 
 _UNINITIALISED = -1
+#: Relative deviation from the reference frame interval below which an interval counts
+#: as timing jitter of the same camera interval (see point 4 above): 10 %, 0.5 ms at
+#: 200 fps. A dropped frame (twice the interval) is far outside it.
+DT_JITTER_RTOL = 0.1
 #: Relative agreement at which two *frozen* covariance groups are one. A group freezes
 #: once a step moves its covariance by less than ``MERGE_RTOL``, which leaves it within
 #: ``MERGE_RTOL / (1 − λ)`` of the steady state (λ the recursion's contraction per
@@ -65,10 +69,6 @@ _UNINITIALISED = -1
 FROZEN_MERGE_RTOL = 1e-10
 #: Distinct frame intervals whose (A, Q) blocks are kept.
 _BLOCK_CACHE_SIZE = 16
-#: Relative deviation from the reference frame interval below which an interval counts
-#: as timing jitter of the same camera interval (see point 4 above): 10 %, 0.5 ms at
-#: 200 fps. A dropped frame (twice the interval) is far outside it.
-DT_JITTER_RTOL = 0.1
 
 
 def _row_dot_einsum(a: FloatArray, b: FloatArray) -> FloatArray:

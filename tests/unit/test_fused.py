@@ -48,7 +48,7 @@ def test_a_second_bank_replays_the_start_path_and_is_still_the_textbook_filter()
     for z in still_frames(1, 4, 600):
         first.step(z, DT_S)
     path = first._sources[0].path
-    assert path is not None and len(path._steps) == 599  # every step after the start
+    assert path is not None and len(path) == 599  # every step after the start
     second = FilterBank(3, noise, R_MM2)
     textbook = [TextbookFilter(noise, R_MM2, (1.0, 1.0, 1.0)) for _ in range(3)]
     worst = 0.0
@@ -58,7 +58,7 @@ def test_a_second_bank_replays_the_start_path_and_is_still_the_textbook_filter()
             filt.step(z[i], DT_S)
             worst = max(worst, float(np.abs(result.position_mm[i] - filt.position_mm).max()))
             np.testing.assert_allclose(result.std_mm[i], filt.std_mm, rtol=1e-12)
-    assert second._sources[0].path is path and len(path._steps) == 599  # replayed only
+    assert second._sources[0].path is path and len(path) == 599  # replayed only
     assert worst < 1e-9
 
 
@@ -88,3 +88,33 @@ def test_groups_keep_their_paths_through_a_miss_and_a_restart_joins_the_start_pa
     assert groups_of(bank) == [[0, 2], [1]]
     assert bank._sources[1].path is path and bank._sources[1].step == 1
     assert bank._sources[0].step == 102
+
+
+def test_streams_share_a_path_only_at_the_same_interval() -> None:
+    # A tracker 20 µs slower per frame is another filter: sharing would approximate it.
+    noise = PaperNoise(5.3e-6)
+    banks = [FilterBank(2, noise, R_MM2) for _ in range(3)]
+    for bank, dt in zip(banks, (DT_S, DT_S, DT_S + 20e-6), strict=True):
+        for z in still_frames(4, 2, 20):
+            bank.step(z, dt)
+    paths = [bank._sources[0].path for bank in banks]
+    assert paths[0] is paths[1] and paths[2] is not paths[0]
+
+
+def test_a_restarted_bank_replays_its_own_path_under_jitter() -> None:
+    # The still model of the adaptive filter restarts after every reach: its reference
+    # interval survives the restart, so it rejoins its own path however the frames jitter.
+    noise = PaperNoise(6.1e-6)
+    rng = np.random.default_rng(8)
+    dts = DT_S * (1.0 + rng.uniform(-0.03, 0.03, 400))
+    bank = FilterBank(2, noise, R_MM2)
+    z = still_frames(7, 2, 400)
+    for k in range(200):
+        bank.step(z[k], float(dts[k]))
+    path = bank._sources[0].path
+    assert path is not None
+    built = len(path)
+    bank.reset(np.ones(2, dtype=bool))
+    for k in range(200, 350):
+        bank.step(z[k], float(dts[k]))
+    assert bank._sources[0].path is path and len(path) == built
