@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kf_clients.sim.scenarios import generator, motion, occlusion, paper
-from kf_clients.sim.scenarios.base import Scenario
+from kf_clients.sim.scenarios.base import PAPER_NOISE_STD_MM, Scenario, measured
 from kf_service.assembly import build_tracker
 from kf_service.config import ArrayConfig, FilterConfig, ServiceConfig
 from kf_service.core import FilterBank, PaperNoise
@@ -176,6 +176,32 @@ def covered_bound_rms(fid: int, seeds: range) -> float:
     return float(np.sqrt(np.mean(sq)))
 
 
+def covered_on_paper_trajectory(fid: int, seeds: range) -> tuple[float, float]:
+    """Fiducial ``fid`` covered by 0.5 mm (random direction) for 2 s from 4 s on the paper's
+    slowly turning trajectory (0.001 rad/s per axis): RMS error from its raise to the
+    cover's end, mm, and the worst clearing delay, frames (inf if never cleared)."""
+    sq: list[float] = []
+    delays: list[float] = []
+    row, first, end = fid - 1, 800, 1200
+    truth = paper.paper_truth(1600)
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        raw = measured(truth, rng, PAPER_NOISE_STD_MM)
+        direction = rng.normal(size=3)
+        raw[first:end, row] += 0.5 * direction / np.linalg.norm(direction)
+        tracker = build_tracker(config({}, paper.PAPER_GEOMETRY_MM), "array", [1, 2, 3, 4])
+        results = [tracker.step(z, 0.005 if k else 1.0) for k, z in enumerate(raw)]
+        occ = np.array([r.occluded[row] for r in results if r.occluded is not None])
+        raised = np.flatnonzero(occ[first:end])
+        if raised.size == 0:
+            continue
+        pos = positions(results)[first + int(raised[0]) : end, row]
+        sq.extend(((pos - truth[first + int(raised[0]) : end, row]) ** 2).sum(axis=1).tolist())
+        cleared = np.flatnonzero(~occ[end:])
+        delays.append(float(cleared[0]) if cleared.size else float("inf"))
+    return float(np.sqrt(np.mean(sq))), max(delays, default=float("nan"))
+
+
 def lever_arm_gains(geometry_mm: np.ndarray) -> str:
     """√tr K per fiducial: 3D RMS of its reconstruction per unit error per axis of the others."""
     gains = []
@@ -293,6 +319,17 @@ def main() -> None:
             (
                 f"covered fiducial {fid} RMS (0.5 mm)",
                 f"still {still:.3f} mm, hand-held {held:.3f} mm",
+            )
+        )
+
+    # The same cover on the paper's slowly turning array: "still" to the adaptive model,
+    # but fiducial 1 drifts 0.5 mm/s against the others' mean.
+    for fid in (1, 2, 3, 4):
+        rms, worst = covered_on_paper_trajectory(fid, seeds)
+        rows.append(
+            (
+                f"covered fiducial {fid}, paper trajectory",
+                f"RMS {rms:.3f} mm, clear worst {worst:.0f} fr",
             )
         )
 

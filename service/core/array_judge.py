@@ -159,6 +159,8 @@ class ArrayJudge:
         self._blend: dict[tuple[bytes, int], FloatArray] = {}
         self._gains: dict[tuple[bytes, int], tuple[FloatArray, FloatArray]] = {}
         self._steps_b: dict[int, StepEstimate] = {}
+        # Consecutive frames each anchored row's residual has been neither its step nor 0.
+        self._drifting: dict[int, int] = {}
         self._eye3 = np.eye(3)
         self._r_info = np.diag(1.0 / np.asarray(r_mm2, dtype=np.float64))
 
@@ -266,7 +268,7 @@ class ArrayJudge:
         reconstruction, both as ``{row: position (3,) mm}``.
         """
         anchor, steps, result = self._anchor, self._steps_b, frame.result
-        anchor.push(frame.z_mm, result.position_mm, result.std_mm)
+        anchor.push(frame.z_mm, result.position_mm, result.std_mm, result.velocity_mm_s, frame.dt_s)
         anchored: dict[int, FloatArray] = {}
         covered: dict[int, FloatArray] = {}
         if not (newly_latched or steps or anchor.anchors):
@@ -283,6 +285,7 @@ class ArrayJudge:
         latched_rows: list[int] = np.flatnonzero(latched).tolist()
         for row in [row for row in steps if row not in latched_rows]:
             del steps[row]
+            self._drifting.pop(row, None)
         if newly_latched:
             row = latched_rows[0]
             steps[row] = StepEstimate()
@@ -300,8 +303,20 @@ class ArrayJudge:
         rotation = fit.rotation
         for row in set(anchor.anchors) | set(steps):
             rebuilt = rotation @ g[row] + fit.translation_mm
-            estimate = anchor.estimate(row, position, trusted)
             step = steps.get(row)
+            consistent, steady = self._consistent(row, step) if step is not None else (True, True)
+            if row in anchor.anchors and not consistent:
+                # The residual against the anchor strays from its step and from zero (the
+                # array turns faster than the drift follows): back to the reconstruction
+                # and its clearing test for the rest of this cover.
+                anchor.stop(row)
+                del steps[row]
+                self._clear.clear(np.arange(self.n) == row)
+                continue
+            # The drift regression learns only while the residual still matches the step:
+            # a cover coming off must not bend the drift it is tested against.
+            z_learn = frame.z_mm[row] if steady else None
+            estimate = anchor.estimate(row, position, trusted, z_learn)
             if estimate is not None:
                 blend = rotation @ self._blend_gain(trusted, row) @ rotation.T
                 anchored[row] = covered[row] = estimate + blend @ (rebuilt - estimate)
@@ -327,6 +342,27 @@ class ArrayJudge:
                 b, b_cov = known
                 covered[row] = fuse(own - b, k_own + b_cov, rebuilt, k_rec)
         return anchored, covered
+
+    def _consistent(self, row: int, step: StepEstimate) -> tuple[bool, bool]:
+        """Whether ``row``'s residual against its anchor still looks like a constant step,
+        and whether it matches that step closely (below ``off_level``).
+
+        The clearing window's mean of that residual must be close to the step estimated
+        since the onset, or to zero (the cover is off). A cover coming off passes
+        through neither for up to a window; a drift stays away from both, so it takes
+        more than ``clear_window`` such frames in a row to call the anchor broken.
+        """
+        count = float(self._clear.count[row])
+        known = step.value()
+        if known is None or count < self._clear.window:
+            return True, True
+        mean = self._clear.mean()[row]
+        level = self.settings.latch.on_level
+        off_step = count * float(np.sum((mean - known[0]) ** 2 / self._sigma**2))
+        off_zero = count * float(np.sum(mean**2 / self._sigma**2))
+        run = self._drifting.get(row, 0) + 1 if off_step > level and off_zero > level else 0
+        self._drifting[row] = run
+        return run <= self.settings.clear_window, off_step < self.settings.latch.off_level
 
     @staticmethod
     def _slow(result: StepResult, trusted: BoolArray) -> bool:

@@ -24,6 +24,7 @@ Units: mm and mm²; frames are counts.
 
 from __future__ import annotations
 
+from collections import deque
 from typing import NamedTuple
 
 import numpy as np
@@ -40,21 +41,36 @@ HISTORY_FRAMES = 80
 #: Frames on each side of the change point, at least: a mean of fewer is too noisy.
 MIN_SEGMENT_FRAMES = 5
 
+#: Frames a residual waits before it enters the drift regression: the clearing window's
+#: length (``GeometrySettings.clear_window``), whose frames must not fit their own test.
+DRIFT_LAG_FRAMES = 20
+
+#: Prior standard deviation of the drift, mm/s: a ridge that keeps a short cover's
+#: noisy slope near zero (a still array) while a long one measures a slow turn.
+DRIFT_PRIOR_MM_S = 0.2
+
 #: The change point's statistic (χ²-like, 3 dof, maximised over the splits) below which
 #: no step is seen in the history: the cover began before it and no anchor is set.
 MIN_STEP_SCORE = 20.0
 
 
 class Anchor(NamedTuple):
-    """One fiducial's reference.
+    """One fiducial's reference, taken at the last frame before the cover's onset.
 
     Attributes:
         position_mm: its position at the reference frame, (3,).
         others_mm: the carrying fiducials' filtered positions at that frame, NaN for
             the rest, (N, 3).
         carriers: the rows of ``others_mm`` that hold a position, (N,).
-        step_mm: the step its measurements took after the reference, (3,).
+        step_mm: the step its measurements took at the onset, (3,).
         step_var_mm2: that step's variance per axis, (3,).
+        time_s: the reference frame's time on the anchor's clock, s.
+        sums: running sums of the drift regression per axis, (5, 3): count, Στ, Στ², Σr,
+            Στr over residuals ``r`` (mm) at times ``τ`` (s) since the reference (updated
+            in place).
+        pending: the newest residuals ``(τ, r)``, held back from the sums for
+            ``DRIFT_LAG_FRAMES`` so that the clearing window never tests against a drift
+            fitted to its own frames.
     """
 
     position_mm: FloatArray
@@ -62,6 +78,9 @@ class Anchor(NamedTuple):
     carriers: BoolArray
     step_mm: FloatArray
     step_var_mm2: FloatArray
+    time_s: float
+    sums: FloatArray
+    pending: deque[tuple[float, FloatArray]]
 
 
 class StillAnchor:
@@ -77,46 +96,66 @@ class StillAnchor:
         self.n = n
         self.history = history
         self._r = np.asarray(r_mm2, dtype=np.float64)
-        # Per frame: measurement, filtered position and its 1-σ, each (N, 3).
-        self._frames = np.full((history, 3, n, 3), np.nan)
+        # Per frame: measurement, filtered position, its 1-σ and the filtered velocity,
+        # each (N, 3); and the frame's time, s (the sum of the frame intervals).
+        self._frames = np.full((history, 4, n, 3), np.nan)
+        self._times = np.zeros(history)
+        self._now_s = 0.0
         self._k = 0
         self.anchors: dict[int, Anchor] = {}
 
-    def push(self, z_mm: FloatArray, position_mm: FloatArray, std_mm: FloatArray) -> None:
-        """This frame's measurements (after the spike gate), filtered positions and their
-        1-σ, each (N, 3) mm, NaN rows where there is none."""
-        slot = self._frames[self._k % self.history]
-        slot[0] = z_mm
-        slot[1] = position_mm
-        slot[2] = std_mm
+    def push(
+        self,
+        z_mm: FloatArray,
+        position_mm: FloatArray,
+        std_mm: FloatArray,
+        velocity_mm_s: FloatArray,
+        dt_s: float,
+    ) -> None:
+        """This frame's measurements (after the spike gate), filtered positions, their 1-σ
+        and velocities, each (N, 3) (mm, mm/s), NaN rows where there is none; ``dt_s`` is
+        the time since the previous frame, s."""
+        slot = self._k % self.history
+        frame = self._frames[slot]
+        frame[0] = z_mm
+        frame[1] = position_mm
+        frame[2] = std_mm
+        frame[3] = velocity_mm_s
+        self._now_s += dt_s
+        self._times[slot] = self._now_s
         self._k += 1
 
     def start(self, row: int, others: BoolArray, frames: int) -> bool:
-        """Anchor ``row`` to the last ``frames`` frames of history; True if it could be.
+        """Anchor ``row`` within the last ``frames`` frames of history; True if it could be.
 
         ``others`` (N,) are the fiducials whose displacement carries the anchor (those
         filtered over the whole span are used). Each measurement of ``row`` is carried
         back to the span's first frame by their mean displacement since; the onset of the
         cover is the change point of that series (two segments of unknown means, the
-        split maximising ``n₁n₂/n · |mean₁ − mean₂|²`` whitened by R). The anchor is the
-        mean before the onset, fused per axis with ``row``'s filtered position at the
-        first frame (independent of it, and far more precise after a long still spell).
-        No anchor when the span is too short or shows no step: the cover may predate it.
+        split maximising ``n₁n₂/n · |mean₁ − mean₂|²`` whitened by R). The reference is
+        the last frame before it: ``row``'s filter there (the longest-converged state the
+        step has not touched) is fused per axis with the mean of its earlier measurements
+        carried to that frame, and its velocity relative to the carriers' is kept (a slow
+        turn of the array moves it against their mean). No anchor when the span is too
+        short or shows no step: the cover may predate it.
         """
         h = min(self._k, self.history, frames)
         if h < 2 * MIN_SEGMENT_FRAMES:
             return False
-        span = self._frames[np.arange(self._k - h, self._k) % self.history]
+        order = np.arange(self._k - h, self._k) % self.history
+        span, times = self._frames[order], self._times[order]
         z, p, std = span[:, 0], span[:, 1], span[:, 2]
         carriers = others & np.isfinite(p).all(axis=(0, 2))
-        if not carriers.any() or not np.isfinite(p[0, row]).all():
+        if not carriers.any():
             return False
         common = p[:, carriers].mean(axis=1)
-        carried = z[:, row] - (common - common[0])
-        carried = carried[np.isfinite(carried).all(axis=1)]
-        n = carried.shape[0]
+        seen = np.flatnonzero(
+            np.isfinite(z[:, row]).all(axis=1) & np.isfinite(p[:, row]).all(axis=1)
+        )
+        n = seen.shape[0]
         if n < 2 * MIN_SEGMENT_FRAMES:
             return False
+        carried = z[seen, row] - (common[seen] - common[0])
         before = np.cumsum(carried, axis=0)
         split = np.arange(MIN_SEGMENT_FRAMES, n - MIN_SEGMENT_FRAMES + 1)
         mean_pre = before[split - 1] / split[:, None]
@@ -126,18 +165,28 @@ class StillAnchor:
         if score[best] < MIN_STEP_SCORE:
             return False
         onset = int(split[best])
+        ref = int(seen[onset - 1])
+        # Every measurement carried to the reference frame by the common displacement.
+        to_ref = z[seen, row] - (common[seen] - common[ref])
+        pre, post = to_ref[:onset].mean(axis=0), to_ref[onset:].mean(axis=0)
         var_pre = self._r / onset
-        var_ref = np.maximum(std[0, row] ** 2, 1e-12)  # no division by a zero σ
-        position = (mean_pre[best] / var_pre + p[0, row] / var_ref) / (1 / var_pre + 1 / var_ref)
+        var_ref = np.maximum(std[ref, row] ** 2, 1e-12)  # no division by a zero σ
+        position = (pre / var_pre + p[ref, row] / var_ref) / (1 / var_pre + 1 / var_ref)
         var_position = 1.0 / (1 / var_pre + 1 / var_ref)
-        others_p = np.where(carriers[:, None], p[0], np.nan)
-        self.anchors[row] = Anchor(
+        anchor = Anchor(
             position,
-            others_p,
+            np.where(carriers[:, None], p[ref], np.nan),
             carriers,
-            mean_post[best] - position,
+            post - position,
             self._r / (n - onset) + var_position,
+            float(times[ref]),
+            np.zeros((5, 3)),
+            deque(),
         )
+        # The covered frames already seen start the drift regression.
+        for k, carried_k in zip(seen[onset:].tolist(), to_ref[onset:], strict=True):
+            _observe(anchor, float(times[k]) - anchor.time_s, carried_k - position)
+        self.anchors[row] = anchor
         return True
 
     def stop(self, row: int) -> None:
@@ -148,10 +197,24 @@ class StillAnchor:
         """Forget every anchor (the array started moving)."""
         self.anchors.clear()
 
-    def estimate(self, row: int, position_mm: FloatArray, others: BoolArray) -> FloatArray | None:
-        """``row``'s position now, (3,) mm, from its anchor and the common displacement of
-        ``others`` (N,) (their filtered positions in ``position_mm``, (N, 3)); None if
-        ``row`` has no anchor or none of ``others`` was filtered at its reference."""
+    def estimate(
+        self,
+        row: int,
+        position_mm: FloatArray,
+        others: BoolArray,
+        z_row_mm: FloatArray | None = None,
+    ) -> FloatArray | None:
+        """``row``'s position at the last frame pushed, (3,) mm; None if ``row`` has no
+        anchor or none of ``others`` (N,) was filtered at its reference.
+
+        The anchor is carried by the common displacement of ``others`` since the
+        reference (their filtered positions in ``position_mm``, (N, 3)) plus ``row``'s own
+        drift: a slow turn of the array moves it against their mean, which its shifted
+        measurements show as a trend of their residual (the step is constant). That
+        trend is a ridge regression over the residuals of the covered frames; the
+        measurement ``z_row_mm`` (3,) mm, when given and finite, joins it
+        ``DRIFT_LAG_FRAMES`` later.
+        """
         anchor = self.anchors.get(row)
         if anchor is None:
             return None
@@ -160,8 +223,26 @@ class StillAnchor:
         if count == 0:
             return None
         shift: FloatArray = (position_mm[rows] - anchor.others_mm[rows]).sum(axis=0) / count
-        placed: FloatArray = anchor.position_mm + shift
+        carried = anchor.position_mm + shift
+        tau = self._now_s - anchor.time_s
+        if z_row_mm is not None and np.isfinite(z_row_mm).all():
+            _observe(anchor, tau, z_row_mm - carried)
+        n, s_t, s_tt, s_r, s_tr = anchor.sums
+        # Per axis: min Σ(r − b − dτ)² / R + d² / σ_d², the 2×2 normal equations solved.
+        s_tt = s_tt + self._r / DRIFT_PRIOR_MM_S**2
+        det = n * s_tt - s_t * s_t
+        ok = det > 0.0
+        drift = np.where(ok, (n * s_tr - s_t * s_r) / np.where(ok, det, 1.0), 0.0)
+        placed: FloatArray = carried + drift * tau
         return placed
+
+
+def _observe(anchor: Anchor, tau_s: float, residual_mm: FloatArray) -> None:
+    """Queue one residual of the covered fiducial; the oldest beyond the lag joins the sums."""
+    anchor.pending.append((tau_s, residual_mm))
+    if len(anchor.pending) > DRIFT_LAG_FRAMES:
+        t, r = anchor.pending.popleft()
+        anchor.sums[:] += np.array([np.ones(3), np.full(3, t), np.full(3, t * t), r, t * r])
 
 
 def reconstruction_gain(geometry_mm: FloatArray, others: BoolArray, row: int) -> FloatArray:

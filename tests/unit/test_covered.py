@@ -73,32 +73,35 @@ def test_still_anchor_finds_the_onset_and_carries_the_position() -> None:
     for k in range(80):
         filtered = truth[k].copy()
         filtered[0] = z[k, 0]  # fiducial 1's own filter follows its shifted measurement
-        anchor.push(z[k], filtered, std)
+        anchor.push(z[k], filtered, std, np.zeros((4, 3)), 0.005)
     assert anchor.start(0, others_of(0), 80)
     seed = anchor.anchors[0]
-    # 60 frames before the onset: the anchor is their mean (σ/√60 per axis).
-    assert np.all(np.abs(seed.position_mm - truth[0, 0]) < 4 * np.sqrt(R_MM2 / 60))
+    # 60 frames before the onset: the anchor is their mean (σ/√60 per axis), carried to
+    # the last of them.
+    assert np.all(np.abs(seed.position_mm - truth[59, 0]) < 4 * np.sqrt(R_MM2 / 60))
     assert np.all(np.abs(seed.step_mm - step) < 4 * np.sqrt(seed.step_var_mm2))
     # Carried by the others' mean displacement since the span's first frame.
     now = truth[-1] + 0.3
     estimate = anchor.estimate(0, now, others_of(0))
     assert estimate is not None
-    np.testing.assert_allclose(estimate, seed.position_mm + (now[1] - truth[0, 1]), atol=1e-9)
+    # No drift learnt from these 20 covered frames: they are still held back.
+    np.testing.assert_allclose(estimate, seed.position_mm + (now[1] - truth[59, 1]), atol=1e-9)
     assert anchor.estimate(0, now, np.zeros(4, dtype=bool)) is None
     assert anchor.estimate(1, now, others_of(1)) is None  # never anchored
     anchor.stop(0)
     assert anchor.estimate(0, now, others_of(0)) is None
 
 
-def test_still_anchor_weighs_a_precise_filter_at_the_first_frame() -> None:
+def test_still_anchor_weighs_a_precise_filter_before_the_onset() -> None:
     rng = np.random.default_rng(4)
     truth, z = still_stream(rng, 60, onset=40, step=np.array([0.4, 0.0, 0.0]), drift_mm=0.0)
     anchor = StillAnchor(4, R_MM2, history=60)
     for k in range(60):
-        std = np.full((4, 3), 1e-4 if k == 0 else 1.0)  # a long-converged filter at frame 0
-        anchor.push(z[k], truth[k], std)
+        std = np.full((4, 3), 1e-4 if 30 <= k < 50 else 1.0)  # converged around the onset
+        anchor.push(z[k], truth[k], std, np.zeros((4, 3)), 0.005)
     assert anchor.start(0, others_of(0), 60)
-    np.testing.assert_allclose(anchor.anchors[0].position_mm, truth[0, 0], atol=1e-3)
+    # The reference is the last frame before the onset, whose precise filter wins.
+    np.testing.assert_allclose(anchor.anchors[0].position_mm, truth[39, 0], atol=1e-3)
 
 
 def test_still_anchor_refuses_a_span_without_a_step_or_too_short() -> None:
@@ -106,11 +109,35 @@ def test_still_anchor_refuses_a_span_without_a_step_or_too_short() -> None:
     truth, z = still_stream(rng, 80, onset=0, step=np.array([0.5, 0.0, 0.0]), drift_mm=0.0)
     anchor = StillAnchor(4, R_MM2, history=80)
     for k in range(80):
-        anchor.push(z[k], truth[k], np.full((4, 3), 0.05))
+        anchor.push(z[k], truth[k], np.full((4, 3), 0.05), np.zeros((4, 3)), 0.005)
     # The cover predates the span: no change point, so no anchor on the shifted point.
     assert not anchor.start(0, others_of(0), 80)
     assert not anchor.start(0, others_of(0), 6)
     assert not anchor.anchors
+
+
+def test_still_anchor_learns_a_slow_drift_of_the_covered_fiducial() -> None:
+    # The array turns slowly: fiducial 1 moves at 0.3 mm/s against the others, which do
+    # not move. Its shifted measurements show the drift; the anchor follows it.
+    rng = np.random.default_rng(6)
+    dt, frames, onset = 0.005, 600, 60
+    truth, z = still_stream(rng, frames, onset=onset, step=np.array([0.5, 0.0, 0.0]), drift_mm=0.0)
+    drift = np.array([0.0, 0.0, 0.3])  # mm/s, along the normal
+    moved = drift * dt * np.arange(frames)[:, None]
+    truth[:, 0] += moved
+    z[:, 0] += moved
+    anchor = StillAnchor(4, R_MM2, history=80)
+    errors = []
+    for k in range(frames):
+        anchor.push(z[k], truth[k], np.full((4, 3), 0.02), np.zeros((4, 3)), dt)
+        if k == 79:
+            assert anchor.start(0, others_of(0), 80)
+        if k >= 80:
+            estimate = anchor.estimate(0, truth[k], others_of(0), z[k, 0])
+            assert estimate is not None
+            errors.append(estimate - truth[k, 0])
+    # Without the drift the error would reach 0.3 mm/s · 2.7 s ≈ 0.8 mm.
+    assert np.abs(np.array(errors[-100:])[:, 2]).max() < 0.1
 
 
 def test_step_estimate_is_the_information_weighted_mean() -> None:
