@@ -354,8 +354,8 @@ class ArrayJudge:
         """
         count = float(self._clear.count[row])
         known = step.value()
-        if known is None or count < self._clear.window:
-            return True, True
+        if known is None or count < self._clear.window // 2:
+            return True, True  # too few frames yet (gated spikes leave gaps in the window)
         mean = self._clear.mean()[row]
         level = self.settings.latch.on_level
         off_step = count * float(np.sum((mean - known[0]) ** 2 / self._sigma**2))

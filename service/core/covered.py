@@ -10,9 +10,11 @@ cover its own filter knew where it was. Two estimates use that:
   mean of its measurements before the onset, found as a change point, fused with its
   filter's state), carried along by the array's *common* displacement since then (the
   mean displacement of the trusted fiducials, which averages their errors instead of
-  magnifying them). Rotation is neglected, which is what "still" buys. Its measurement's
-  residual against the anchor is ≈ ``b`` while covered and ≈ 0 once the cover is off: a
-  clearing test without the lever-arm error.
+  magnifying them). A slow turn of the array moves it against that mean; its own
+  shifted measurements show that as a trend of their residual (``b`` is constant), so a
+  ridge regression of the residual learns the drift. The residual against the anchor is
+  ≈ ``b`` while covered and ≈ 0 once the cover is off: a clearing test without the
+  lever-arm error.
 * ``StepEstimate`` (any motion): ``b`` accumulated over the cover, each frame's
   observation weighted by its covariance (a measurement against the anchor, or the
   fiducial's own filtered position against the pose's reconstruction, whose covariance
