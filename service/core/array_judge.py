@@ -162,6 +162,7 @@ class ArrayJudge:
         # Consecutive frames each anchored row's residual has been neither its step nor 0.
         self._drifting: dict[int, int] = {}
         self._eye3 = np.eye(3)
+        self._inv_r: list[float] = (1.0 / np.asarray(r_mm2, dtype=np.float64)).tolist()
         self._r_info = np.diag(1.0 / np.asarray(r_mm2, dtype=np.float64))
 
     def drop(self, rows: BoolArray) -> None:
@@ -356,10 +357,14 @@ class ArrayJudge:
         known = step.value()
         if known is None or count < self._clear.window // 2:
             return True, True  # too few frames yet (gated spikes leave gaps in the window)
-        mean = self._clear.mean()[row]
+        # Plain floats: three axes.
+        mean: list[float] = self._clear.mean()[row].tolist()
+        step_mm: list[float] = known[0].tolist()
         level = self.settings.latch.on_level
-        off_step = count * float(np.sum((mean - known[0]) ** 2 / self._sigma**2))
-        off_zero = count * float(np.sum(mean**2 / self._sigma**2))
+        off_step = count * sum(
+            (m - b) ** 2 * w for m, b, w in zip(mean, step_mm, self._inv_r, strict=True)
+        )
+        off_zero = count * sum(m * m * w for m, w in zip(mean, self._inv_r, strict=True))
         run = self._drifting.get(row, 0) + 1 if off_step > level and off_zero > level else 0
         self._drifting[row] = run
         return run <= self.settings.clear_window, off_step < self.settings.latch.off_level

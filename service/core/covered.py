@@ -26,6 +26,7 @@ Units: mm and mm²; frames are counts.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from typing import NamedTuple
 
@@ -67,12 +68,7 @@ class Anchor(NamedTuple):
         step_mm: the step its measurements took at the onset, (3,).
         step_var_mm2: that step's variance per axis, (3,).
         time_s: the reference frame's time on the anchor's clock, s.
-        sums: running sums of the drift regression per axis, (5, 3): count, Στ, Στ², Σr,
-            Στr over residuals ``r`` (mm) at times ``τ`` (s) since the reference (updated
-            in place).
-        pending: the newest residuals ``(τ, r)``, held back from the sums for
-            ``DRIFT_LAG_FRAMES`` so that the clearing window never tests against a drift
-            fitted to its own frames.
+        drift: the regression of its drift (updated in place).
     """
 
     position_mm: FloatArray
@@ -81,8 +77,49 @@ class Anchor(NamedTuple):
     step_mm: FloatArray
     step_var_mm2: FloatArray
     time_s: float
-    sums: FloatArray
-    pending: deque[tuple[float, FloatArray]]
+    drift: DriftFit
+
+
+class DriftFit:
+    """Ridge regression ``r = b + d·τ`` per axis of a covered fiducial's residuals.
+
+    ``r`` (mm) is its measurement against the anchor carried by the common displacement,
+    ``τ`` (s) the time since the reference; the step ``b`` is constant, so the slope ``d``
+    (mm/s) is how the fiducial drifts against the others' mean. Each residual waits
+    ``DRIFT_LAG_FRAMES`` before it joins the fit, so that the clearing window never tests
+    against a drift fitted to its own frames. Plain floats: three axes, a few sums.
+
+    Args:
+        r_mm2: measurement variance per axis, (3,) mm² (scales the ridge).
+    """
+
+    def __init__(self, r_mm2: FloatArray) -> None:
+        self._ridge = [float(v) / DRIFT_PRIOR_MM_S**2 for v in r_mm2]
+        self._n = self._st = self._stt = 0.0
+        self._sr = [0.0, 0.0, 0.0]
+        self._str = [0.0, 0.0, 0.0]
+        self._pending: deque[tuple[float, list[float]]] = deque()
+
+    def add(self, tau_s: float, residual_mm: list[float]) -> None:
+        """Queue one residual (3 floats, mm) at ``tau_s``; the oldest beyond the lag joins."""
+        self._pending.append((tau_s, residual_mm))
+        if len(self._pending) > DRIFT_LAG_FRAMES:
+            t, r = self._pending.popleft()
+            self._n += 1.0
+            self._st += t
+            self._stt += t * t
+            for axis in range(3):
+                self._sr[axis] += r[axis]
+                self._str[axis] += t * r[axis]
+
+    def slope(self) -> list[float]:
+        """The drift per axis, mm/s: min Σ(r − b − dτ)²/R + d²/σ_d², by its normal equations."""
+        n, st = self._n, self._st
+        out = []
+        for axis in range(3):
+            det = n * (self._stt + self._ridge[axis]) - st * st
+            out.append((n * self._str[axis] - st * self._sr[axis]) / det if det > 0.0 else 0.0)
+        return out
 
 
 class StillAnchor:
@@ -182,12 +219,13 @@ class StillAnchor:
             post - position,
             self._r / (n - onset) + var_position,
             float(times[ref]),
-            np.zeros((5, 3)),
-            deque(),
+            DriftFit(self._r),
         )
         # The covered frames already seen start the drift regression.
-        for k, carried_k in zip(seen[onset:].tolist(), to_ref[onset:], strict=True):
-            _observe(anchor, float(times[k]) - anchor.time_s, carried_k - position)
+        for k, carried_k in zip(
+            seen[onset:].tolist(), (to_ref[onset:] - position).tolist(), strict=True
+        ):
+            anchor.drift.add(float(times[k]) - anchor.time_s, carried_k)
         self.anchors[row] = anchor
         return True
 
@@ -227,24 +265,13 @@ class StillAnchor:
         shift: FloatArray = (position_mm[rows] - anchor.others_mm[rows]).sum(axis=0) / count
         carried = anchor.position_mm + shift
         tau = self._now_s - anchor.time_s
-        if z_row_mm is not None and np.isfinite(z_row_mm).all():
-            _observe(anchor, tau, z_row_mm - carried)
-        n, s_t, s_tt, s_r, s_tr = anchor.sums
-        # Per axis: min Σ(r − b − dτ)² / R + d² / σ_d², the 2×2 normal equations solved.
-        s_tt = s_tt + self._r / DRIFT_PRIOR_MM_S**2
-        det = n * s_tt - s_t * s_t
-        ok = det > 0.0
-        drift = np.where(ok, (n * s_tr - s_t * s_r) / np.where(ok, det, 1.0), 0.0)
-        placed: FloatArray = carried + drift * tau
+        if z_row_mm is not None:
+            residual: list[float] = (z_row_mm - carried).tolist()
+            if all(math.isfinite(value) for value in residual):
+                anchor.drift.add(tau, residual)
+        slope = anchor.drift.slope()
+        placed: FloatArray = carried + np.array(slope) * tau
         return placed
-
-
-def _observe(anchor: Anchor, tau_s: float, residual_mm: FloatArray) -> None:
-    """Queue one residual of the covered fiducial; the oldest beyond the lag joins the sums."""
-    anchor.pending.append((tau_s, residual_mm))
-    if len(anchor.pending) > DRIFT_LAG_FRAMES:
-        t, r = anchor.pending.popleft()
-        anchor.sums[:] += np.array([np.ones(3), np.full(3, t), np.full(3, t * t), r, t * r])
 
 
 def reconstruction_gain(geometry_mm: FloatArray, others: BoolArray, row: int) -> FloatArray:
