@@ -40,8 +40,9 @@ WIDTH = 18
 #: Longest start path kept (steps); beyond it, banks build their own steps. The paper's
 #: Q converges in ~4000 steps at 200 fps; 12 000 is a minute at 200 fps.
 MAX_PATH_STEPS = 12_000
-#: Start paths kept: (configuration, interval) pairs, ~0.6 KB per step each.
-_MAX_PATHS = 16
+#: Configurations, and intervals per configuration, whose start paths are kept (a path
+#: is ~0.6 KB per step).
+_MAX_PATHS = 8
 
 # Where the per-axis parts sit in the fused matrix, as flat indices: the state block of
 # axis ``i`` is rows and columns 3i..3i+2, its measurement row is 9 + i.
@@ -160,7 +161,8 @@ class StartPath:
     build step ``j`` both get the one that was stored first, and the two are equal.
     """
 
-    def __init__(self, r_mm2: FloatArray, blocks: Blocks) -> None:
+    def __init__(self, r_mm2: FloatArray, blocks: Blocks, dt_s: float) -> None:
+        self.dt_s = dt_s
         self._r_mm2 = r_mm2
         self._blocks = blocks
         self._gains: dict[int, Gain] = {}
@@ -187,29 +189,43 @@ class StartPath:
         return self._frozen.setdefault(0, FusedStep.out_of(p, self._r_mm2, self._blocks))
 
 
-_paths: dict[tuple[object, ...], StartPath] = {}
+_paths: dict[tuple[object, ...], dict[float, StartPath]] = {}
 
 
 def start_path(
-    noise: ProcessNoise, r_mm2: FloatArray, p0_diag: FloatArray, dt_s: float, blocks: Blocks
+    noise: ProcessNoise,
+    r_mm2: FloatArray,
+    p0_diag: FloatArray,
+    dt_s: float,
+    blocks: Blocks,
+    *,
+    near_rtol: float = 0.0,
 ) -> StartPath | None:
-    """The start path of ``(noise, R, P0, dt)`` (``blocks`` are those of ``dt_s``).
+    """The start path of ``(noise, R, P0)`` at the reference interval ``dt_s``
+    (``blocks`` are those of ``dt_s``), created if there is none.
 
-    Banks share a path only at the very same reference interval: a stream with a
-    constant frame interval then stays the exact filter. (A bank keeps its reference
-    across restarts, so the motion-adaptive filter's still bank, restarted after every
-    reach, replays its own path even when the tracker's timestamps jitter.) None for a
-    noise model that cannot be a dictionary key: the bank then builds every step.
+    With ``near_rtol``, a path whose interval is within that relative distance of
+    ``dt_s`` is returned if there is none at ``dt_s`` itself; the caller then takes the
+    path's ``dt_s`` as its reference interval. None for a noise model that cannot be a
+    dictionary key: the bank then builds every step itself.
     """
-    key = (noise, tuple(r_mm2.tolist()), tuple(p0_diag.tolist()), dt_s)
+    key = (noise, tuple(r_mm2.tolist()), tuple(p0_diag.tolist()))
     try:
-        path = _paths.get(key)
+        paths = _paths.get(key)
     except TypeError:
         return None
-    if path is None:
+    if paths is None:
         if len(_paths) >= _MAX_PATHS:
             _paths.clear()  # banks that hold a path keep it; new ones start afresh
-        path = _paths.setdefault(key, StartPath(r_mm2, blocks))
+        paths = _paths.setdefault(key, {})
+    path = paths.get(dt_s)
+    if path is None and near_rtol > 0.0:
+        near = [p for dt, p in paths.items() if abs(dt - dt_s) <= near_rtol * dt_s]
+        path = near[0] if near else None
+    if path is None:
+        if len(paths) >= _MAX_PATHS:
+            paths.clear()
+        path = paths.setdefault(dt_s, StartPath(r_mm2, blocks, dt_s))
     return path
 
 

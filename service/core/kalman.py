@@ -275,16 +275,47 @@ class FilterBank:
         source = self._sources[g]
         if source.frozen is not None:
             return source.frozen
-        blocks = self._blocks[self._dt_cached]
         if source.pending:
             source.pending = False
-            source.path = start_path(
-                self.noise, self.r_mm2, self.p0.diagonal(), self._dt_cached, blocks
-            )
-            source.step = 0
+            source.path, source.step = self._join_path(), 0
+        blocks = self._blocks[self._dt_cached]
         if source.path is not None:
             return source.path.step(source.step, self.pg[g])
         return FusedStep.out_of(self.pg[g], self.r_mm2, blocks)
+
+    def _join_path(self) -> StartPath | None:
+        """The start path of a group that started on the last frame.
+
+        A whole bank whose reference interval is not a whole number of microseconds
+        (a tracker's jittering timestamps: a regular tracker's interval is, e.g.
+        5000 µs at 200 fps) joins a path within ``DT_JITTER_RTOL`` of it and takes that
+        path's interval as its reference, so that the streams of one jittering tracker
+        share one path. Any other group joins the path of its exact interval, and
+        stays the exact filter.
+        """
+        dt_s = self._dt_cached
+        jittered = len(self._sources) == 1 and not _whole_microseconds(dt_s)
+        path = start_path(
+            self.noise,
+            self.r_mm2,
+            self.p0.diagonal(),
+            dt_s,
+            self._blocks[dt_s],
+            near_rtol=DT_JITTER_RTOL if jittered else 0.0,
+        )
+        if path is not None and path.dt_s != dt_s:
+            self._rebase(path.dt_s)
+        return path
+
+    def _rebase(self, dt_s: float) -> None:
+        """Make ``dt_s`` (within jitter of the reference) this frame's reference."""
+        # The state has moved by (frame − old reference) and the step will move it by
+        # the new reference: make up the difference, so that it still moves by the frame.
+        self._advance_state(transition_block(self._dt_cached - dt_s))
+        if dt_s not in self._blocks:
+            self._blocks[dt_s] = Blocks.over(dt_s, self.noise)
+        self._a, self._q = self._blocks[dt_s].a, self._blocks[dt_s].q
+        self._dt_cached = dt_s
 
     def _took_step(self, g: int, fused: FusedStep) -> None:
         """Group ``g`` updated by ``fused``: move along its path; freeze on convergence."""
@@ -628,6 +659,12 @@ class FilterBank:
         self._member_rows = members
         self._members = [np.array(rows, dtype=np.intp) for rows in members]
         self._refresh_steady()
+
+
+def _whole_microseconds(dt_s: float) -> bool:
+    """Whether ``dt_s`` is a whole number of microseconds (to a nanosecond)."""
+    us = dt_s * 1e6
+    return abs(us - round(us)) < 1e-3
 
 
 @dataclass(slots=True)

@@ -7,7 +7,7 @@ from numpy.typing import NDArray
 
 from kf_service.core import FilterBank, PaperNoise, WhiteJerkNoise
 from kf_service.core.fused import Blocks, FusedStep, start_path
-from kf_service.core.textbook import TextbookFilter
+from kf_service.core.textbook import TextbookFilter, transition_9
 
 FloatArray = NDArray[np.float64]
 
@@ -90,8 +90,9 @@ def test_groups_keep_their_paths_through_a_miss_and_a_restart_joins_the_start_pa
     assert bank._sources[0].step == 102
 
 
-def test_streams_share_a_path_only_at_the_same_interval() -> None:
-    # A tracker 20 µs slower per frame is another filter: sharing would approximate it.
+def test_regular_streams_share_a_path_only_at_their_own_interval() -> None:
+    # A regular tracker 20 µs slower per frame is another filter: sharing a path would
+    # approximate it, so it gets its own.
     noise = PaperNoise(5.3e-6)
     banks = [FilterBank(2, noise, R_MM2) for _ in range(3)]
     for bank, dt in zip(banks, (DT_S, DT_S, DT_S + 20e-6), strict=True):
@@ -99,6 +100,32 @@ def test_streams_share_a_path_only_at_the_same_interval() -> None:
             bank.step(z, dt)
     paths = [bank._sources[0].path for bank in banks]
     assert paths[0] is paths[1] and paths[2] is not paths[0]
+    assert [bank.covariance_interval_s for bank in banks] == [DT_S, DT_S, DT_S + 20e-6]
+
+
+def test_a_jittered_start_joins_a_nearby_path_and_still_moves_by_its_own_intervals() -> None:
+    noise = PaperNoise(5.9e-6)
+    first = FilterBank(2, noise, R_MM2)
+    for z in still_frames(4, 2, 50):
+        first.step(z, DT_S)
+    # A second array whose timestamps jitter (intervals of whole nanoseconds, ±2 %).
+    rng = np.random.default_rng(6)
+    dts = np.round(DT_S * (1.0 + rng.uniform(-0.02, 0.02, 300)), 9)
+    second = FilterBank(2, noise, R_MM2)
+    reference = [TextbookFilter(noise, R_MM2, (1.0, 1.0, 1.0)) for _ in range(2)]
+    worst = 0.0
+    for k, z in enumerate(still_frames(5, 2, 300)):
+        result = second.step(z, float(dts[k]))
+        for i, filt in enumerate(reference):
+            if filt.x is not None:
+                # The joined path's interval is the reference; the state moves by the
+                # frame's own interval.
+                filt.x = transition_9(float(dts[k]) - DT_S) @ filt.x
+            filt.step(z[i], DT_S)
+            worst = max(worst, float(np.abs(result.position_mm[i] - filt.position_mm).max()))
+    assert second._sources[0].path is first._sources[0].path
+    assert second.covariance_interval_s == DT_S
+    assert worst < 1e-9
 
 
 def test_a_restarted_bank_replays_its_own_path_under_jitter() -> None:

@@ -15,7 +15,7 @@ import pytest
 from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
-from kf_service.core import FilterBank, PaperNoise, ProcessNoise, WhiteJerkNoise
+from kf_service.core import FilterBank, PaperNoise, ProcessNoise, WhiteJerkNoise, fused
 from kf_service.core.kalman import DT_JITTER_RTOL
 from kf_service.core.noise import transition_block
 from kf_service.core.textbook import H, TextbookFilter, process_noise_9, transition_9
@@ -249,6 +249,9 @@ def jittered_session(seed: int, n: int, n_frames: int, jitter: float) -> tuple[S
 @pytest.mark.parametrize("model", sorted(NOISES))
 def test_jittering_interval_moves_the_state_exactly_and_keeps_the_gain(model: str) -> None:
     noise = NOISES[model][0]
+    # As in a fresh process: no start path of a nearby interval for the bank to join
+    # (``test_fused`` covers joining one), so its reference is its own first interval.
+    fused.forget_paths()
     session, _ = jittered_session(seed=4, n=3, n_frames=6000, jitter=0.04)
     n = session.z_mm.shape[1]
     bank = FilterBank(n, noise, R_MM2, P0_DIAG)
