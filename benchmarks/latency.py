@@ -4,8 +4,9 @@ Starts the real ``kf-service`` twice, with the built-in defaults (no array geome
 with every benchmark array's geometry configured (pose, occlusion tests,
 reconstruction), and ``benchmarks/relay.py`` (decode + republish, no filtering), as
 subprocesses with the same Zenoh settings, then drives each in turn from this process:
-N arrays × 200 fps of 4 fiducials with the paper's noise, ``t_ns`` stamped at send,
-latency = receive time − ``t_ns`` of the filtered frame (one host, one clock). Runs
+N arrays × 200 fps of 4 fiducials with the paper's noise, ``t_ns`` the scheduled capture
+time with 20 µs of jitter (a tracker's clock), latency = receive time of the filtered
+frame − the time its raw frame was sent (one host, one clock). Runs
 alternate between the targets so that drift in the machine's load hits all alike.
 Prints p50/p99 latency and loss for each and the services' ratios to the relay, each
 service's own ``kf_processing_seconds`` p99 (from its /metrics histogram), and the
@@ -51,6 +52,9 @@ FIDUCIALS_MM = np.array(
 NOISE_STD_MM = (0.15, 0.15, 0.21)
 #: Distinct noisy frames cycled through by the sender (5 s at 200 fps).
 NOISY_FRAMES = 1000
+#: Jitter of the capture timestamps (uniform ±, s): a tracker stamping frames in
+#: software; hardware stamps jitter far less.
+T_NS_JITTER_S = 20e-6
 #: Arrays the geometry-configured service knows (a0 … a15).
 GEOMETRY_ARRAYS = 16
 
@@ -136,9 +140,15 @@ class Target:
 
 
 def drive(target: Target, n_arrays: int, rate_hz: float, duration_s: float, low: bool) -> Run:
-    """Publish to ``target`` for ``duration_s`` and measure what comes back."""
+    """Publish to ``target`` for ``duration_s`` and measure what comes back.
+
+    ``t_ns`` is the frame's capture time as a tracker's camera clock gives it: the
+    frame's scheduled time, with ``T_NS_JITTER_S`` of uniform jitter, so that a late
+    send does not shorten the next interval. Latency is measured from the actual send.
+    """
     latencies: list[float] = []
     seen: set[tuple[str, int]] = set()
+    sent_ns: dict[tuple[str, int], int] = {}
     lock = threading.Lock()
     warmup = int(0.5 * rate_hz)  # frames before this seq are not measured
 
@@ -147,10 +157,14 @@ def drive(target: Target, n_arrays: int, rate_hz: float, duration_s: float, low:
         stamp = STAMP_DECODER.decode(payload)
         if stamp.seq >= warmup:
             with lock:
-                latencies.append((now - stamp.t_ns) * 1e-9)
+                sent = sent_ns.get((key.rsplit("/", 1)[1], stamp.seq))
+                if sent is None:
+                    return  # a straggler of an earlier run, not sent by this one
+                latencies.append((now - sent) * 1e-9)
                 seen.add((key, stamp.seq))
 
     settings = BusSettings(connect=(target.endpoint,), multicast_scouting=False, low_latency=low)
+    rng = np.random.default_rng(n_arrays)
     with Bus(settings) as bus:
         bus.subscribe("kf/filtered/bench/**", on_filtered)
         names = [f"a{i}" for i in range(n_arrays)]
@@ -158,6 +172,8 @@ def drive(target: Target, n_arrays: int, rate_hz: float, duration_s: float, low:
         time.sleep(0.5)
         period = 1.0 / rate_hz
         total = warmup + int(duration_s * rate_hz)
+        jitter_ns = (rng.uniform(-1.0, 1.0, total) * T_NS_JITTER_S * 1e9).astype(np.int64)
+        capture0_ns = time.time_ns()
         start = t0 = time.perf_counter()
         sent = 0
         for k in range(total):
@@ -168,8 +184,12 @@ def drive(target: Target, n_arrays: int, rate_hz: float, duration_s: float, low:
             if pause > 0:
                 time.sleep(pause)
             fiducials = FRAMES[k % NOISY_FRAMES]
-            for put in puts:
-                put(encode(RawFrame(seq=k, t_ns=time.time_ns(), fiducials=fiducials)))
+            t_ns = capture0_ns + round(k * period * 1e9) + int(jitter_ns[k])
+            for name, put in zip(names, puts, strict=True):
+                payload = encode(RawFrame(seq=k, t_ns=t_ns, fiducials=fiducials))
+                with lock:
+                    sent_ns[(name, k)] = time.time_ns()
+                put(payload)
             if k >= warmup:
                 sent += n_arrays
         elapsed = time.perf_counter() - t0
