@@ -77,6 +77,10 @@ filter:
     confirm_frames: 3
     # Consecutive frames below off_level before it is cleared. Default 5.
     clear_frames: 5
+    # Consecutive frames above on_level before `occluded` is raised on the step test
+    # alone (a shift geometry cannot see, on a still array): a reach that begins with
+    # one fiducial looks like its step for up to ~6 frames. Default 8.
+    step_confirm_frames: 8
     # When another fiducial's geometric statistic is within this fraction of the
     # largest, geometry cannot tell them apart and the step test decides. Default 0.7.
     tie_ratio: 0.7

@@ -37,7 +37,9 @@ def _geometry(
         fre_frames=o.fre_frames,
         detect_window=o.detect_window,
         clear_window=o.clear_window,
-        latch=LatchSettings(o.on_level, o.off_level, o.confirm_frames, o.clear_frames),
+        latch=LatchSettings(
+            o.on_level, o.off_level, o.confirm_frames, o.clear_frames, o.step_confirm_frames
+        ),
         tie_ratio=o.tie_ratio,
     )
 

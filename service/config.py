@@ -104,6 +104,7 @@ class OcclusionConfig(_Section):
     off_level: PositiveFloat = 12.0
     confirm_frames: int = Field(3, ge=1)
     clear_frames: int = Field(5, ge=1)
+    step_confirm_frames: int = Field(8, ge=1)
     tie_ratio: float = Field(0.7, gt=0, le=1)
     fre_frames: int = Field(20, ge=1)
 

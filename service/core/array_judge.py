@@ -183,7 +183,7 @@ class ArrayJudge:
         newly_latched = False
         if not self._latch.latched.any():
             candidate, level, by_geometry = self._candidate(frame, geo_levels)
-            self._latch.update_raise(candidate, level)
+            self._latch.update_raise(candidate, level, by_geometry)
             if self._latch.latched.any():
                 self._clear.clear(np.ones(self.n, dtype=bool))
                 self._raised_by_geometry = by_geometry
@@ -498,6 +498,9 @@ class ArrayJudge:
         best: int | None = None
         best_level = 0.0
         by_geometry = False
+        # The step test trusts the filter's past state: not while moving, nor in the
+        # first frames after the still model took over again (a restarted bank).
+        calm = not moving and frame.still_run >= 2 * self._steps.window
         # Plain floats from here: ``max`` and ``index`` give numpy's first-maximum argmax,
         # and the levels are finite (window means over at least half a window).
         if geo_levels is not None:
@@ -511,11 +514,14 @@ class ArrayJudge:
                 loud = ties[_first_max([jump[row] for row in ties])]
                 if jump[loud] > self.settings.latch.off_level:
                     best = loud
-            best_level = levels[best]
-            by_geometry = True
-        # The step test trusts the filter's past state: not while moving, nor in the
-        # first frames after the still model took over again (a restarted bank).
-        calm = not moving and frame.still_run >= 2 * self._steps.window
+                elif calm:
+                    # On a calm array the step test is trustworthy, and it is silent:
+                    # geometry names nobody rather than guess among the tied (its own
+                    # pick is noise; the calm branch below may still name one).
+                    best = None
+            if best is not None:
+                best_level = levels[best]
+                by_geometry = True
         if calm:
             jump = self._jumps(dt_s) if jump is None else jump
             loudest = _first_max(jump)

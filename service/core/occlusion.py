@@ -251,12 +251,19 @@ class StepTest:
 
 @dataclass(frozen=True)
 class LatchSettings:
-    """Hysteresis of the ``occluded`` decision (levels are χ²-like, dimensionless)."""
+    """Hysteresis of the ``occluded`` decision (levels are χ²-like, dimensionless).
+
+    ``step_confirm_frames`` replaces ``confirm_frames`` for a candidate named by the
+    step test alone: a reach that begins with one fiducial's motion (the one farthest
+    from the axis the array starts to turn about) looks like that fiducial's step for a
+    few frames, up to 6 in 30 minutes of hand-held data, and never longer.
+    """
 
     on_level: float = 30.0
     off_level: float = 12.0
     confirm_frames: int = 3
     clear_frames: int = 5
+    step_confirm_frames: int = 8
 
 
 class OcclusionLatch:
@@ -268,8 +275,9 @@ class OcclusionLatch:
         self._above = np.zeros(n, dtype=np.int64)
         self._below = np.zeros(n, dtype=np.int64)
 
-    def update_raise(self, candidate: int | None, level: float) -> None:
-        """Feed this frame's strongest candidate (row or None) and its statistic."""
+    def update_raise(self, candidate: int | None, level: float, by_geometry: bool = True) -> None:
+        """Feed this frame's strongest candidate (row or None), its statistic, and
+        whether geometry (rather than the step test alone) named it."""
         s = self.settings
         if candidate is None or not level > s.on_level:
             self._above[:] = 0  # the common case, kept cheap
@@ -278,7 +286,8 @@ class OcclusionLatch:
         hit[candidate] = True
         self._above = np.where(hit, self._above + 1, 0)
         if not self.latched.any():
-            ready = np.flatnonzero(self._above >= s.confirm_frames)
+            confirm = s.confirm_frames if by_geometry else s.step_confirm_frames
+            ready = np.flatnonzero(self._above >= confirm)
             if ready.size:
                 self.latched[ready[0]] = True
                 self._below[:] = 0

@@ -169,3 +169,15 @@ def test_latch_needs_consecutive_frames_of_the_same_candidate() -> None:
     for candidate in (0, 1, 0, 1, 0, 1):
         latch.update_raise(candidate, 100.0)
     assert not latch.latched.any()
+
+
+def test_a_candidate_of_the_step_test_alone_needs_step_confirm_frames() -> None:
+    # A reach that starts with one fiducial looks like its step for a few frames; a
+    # candidate only the step test names must outlast that, one named by geometry not.
+    settings = LatchSettings(confirm_frames=3, step_confirm_frames=8)
+    by_step, by_geometry = OcclusionLatch(4, settings), OcclusionLatch(4, settings)
+    for frame in range(1, 9):
+        by_step.update_raise(1, 50.0, by_geometry=False)
+        by_geometry.update_raise(1, 50.0, by_geometry=True)
+        assert by_geometry.latched[1] == (frame >= 3)
+        assert by_step.latched[1] == (frame >= 8)
