@@ -137,8 +137,9 @@ def runners(bank: FilterBank, frames: FloatArray) -> tuple[dict[str, Runner], Ba
     copy of it (``bank, jittered dt``) is stepped with a frame interval that alternates
     by ``JITTER`` (5 %, 250 µs), as a software-stamped tracker's would: it keeps the
     frozen gain and first moves the state by the difference. Another copy
-    (``bank, general step``) has its first fiducial missing on every frame: the
-    general, masked step with two covariance groups, the bank's slowest path.
+    (``bank, one missing``) has its first fiducial missing on every frame: two
+    covariance groups, one updating with its frozen gain and one coasting, each its
+    own product (a fiducial hidden by a hand for a while).
     """
     fp, tb = filterpy_filters(bank), textbook_filters(bank)
     jittered = copy.deepcopy(bank)
@@ -181,7 +182,7 @@ def runners(bank: FilterBank, frames: FloatArray) -> tuple[dict[str, Runner], Ba
         "numpy 9×9": run_textbook,
         "bank": run_bank,
         "bank, jittered dt": run_jittered,
-        "bank, general step": run_one_missing,
+        "bank, one missing": run_one_missing,
     }
     return methods, Baselines(fp, tb)
 
@@ -289,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         "| N | filterpy µs/fid | numpy 9×9 µs/fid | bank µs/fid | bank µs/frame "
         "| numpy 9×9 vs filterpy | bank vs filterpy | bank, jittered dt µs/frame "
-        "| jittered vs filterpy | bank, general step µs/frame | general vs filterpy |"
+        "| jittered vs filterpy | bank, one missing µs/frame | one missing vs filterpy |"
     )
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     worst = 0.0
@@ -299,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
         fp, tb, bank, jit, general = (statistics.median(t) for t in times.values())
         tb_ratio, bank_ratio, jit_ratio, general_ratio = (
             statistics.median(f / t for f, t in zip(times["filterpy"], times[name], strict=True))
-            for name in ("numpy 9×9", "bank", "bank, jittered dt", "bank, general step")
+            for name in ("numpy 9×9", "bank", "bank, jittered dt", "bank, one missing")
         )
         print(
             f"| {n} | {fp / n:.2f} | {tb / n:.2f} | {bank / n:.3f} | {bank:.2f} "
