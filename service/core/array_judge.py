@@ -528,7 +528,14 @@ class ArrayJudge:
             others = max([0.0, *jump[:loudest], *jump[loudest + 1 :]])
             quiet = others < self.settings.latch.off_level
             if quiet and jump[loudest] > best_level:
-                best, best_level, by_geometry = loudest, jump[loudest], False
+                # Named by the step test; geometry backs it if its own statistic for the
+                # same fiducial is over the raise level too (then the shorter confirmation
+                # and the geometric clearing test apply).
+                backed = (
+                    geo_levels is not None
+                    and float(geo_levels[loudest]) > self.settings.latch.on_level
+                )
+                best, best_level, by_geometry = loudest, jump[loudest], backed
         return best, best_level, by_geometry
 
     def _geometry_alarm(self, settings: GeometrySettings, fit: RigidFit | None) -> bool:
