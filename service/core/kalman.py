@@ -239,16 +239,21 @@ class FilterBank:
             return
         if not dt_s > 0.0:
             raise ValueError("dt_s must be positive")
-        if dt_s not in self._blocks:
-            if len(self._blocks) >= _BLOCK_CACHE_SIZE:
-                self._blocks.clear()
-            self._blocks[dt_s] = Blocks.over(dt_s, self.noise)
-        self._a, self._q = self._blocks[dt_s].a, self._blocks[dt_s].q
-        self._dt_cached = dt_s
+        self._use_reference(dt_s)
         # Frozen steps and paths are for one interval; a group that has just started
         # still joins the path of the interval it first updates at.
         self._sources = [_Source(pending=source.pending) for source in self._sources]
         self._steady = None
+
+    def _use_reference(self, dt_s: float) -> None:
+        """Make ``dt_s`` the interval the covariance moves by, with its blocks."""
+        blocks = self._blocks.get(dt_s)
+        if blocks is None:
+            if len(self._blocks) >= _BLOCK_CACHE_SIZE:
+                self._blocks.clear()
+            blocks = self._blocks[dt_s] = Blocks.over(dt_s, self.noise)
+        self._a, self._q = blocks.a, blocks.q
+        self._dt_cached = dt_s
 
     def _advance_state(self, a: FloatArray) -> None:
         """``x ← A x`` for every filter, ``a`` (3, 3); the covariance is not touched."""
@@ -295,27 +300,29 @@ class FilterBank:
         """
         dt_s = self._dt_cached
         jittered = len(self._sources) == 1 and not _whole_microseconds(dt_s)
-        path = start_path(
+        path = self._start_path(DT_JITTER_RTOL if jittered else 0.0)
+        if path is not None and path.dt_s != dt_s:
+            self._rebase(path.dt_s)
+        return path
+
+    def _start_path(self, near_rtol: float = 0.0) -> StartPath | None:
+        """``fused.start_path`` of this bank's configuration at its reference interval."""
+        dt_s = self._dt_cached
+        return start_path(
             self.noise,
             self.r_mm2,
             self.p0.diagonal(),
             dt_s,
             self._blocks[dt_s],
-            near_rtol=DT_JITTER_RTOL if jittered else 0.0,
+            near_rtol=near_rtol,
         )
-        if path is not None and path.dt_s != dt_s:
-            self._rebase(path.dt_s)
-        return path
 
     def _rebase(self, dt_s: float) -> None:
         """Make ``dt_s`` (within jitter of the reference) this frame's reference."""
         # The state has moved by (frame − old reference) and the step will move it by
         # the new reference: make up the difference, so that it still moves by the frame.
         self._advance_state(transition_block(self._dt_cached - dt_s))
-        if dt_s not in self._blocks:
-            self._blocks[dt_s] = Blocks.over(dt_s, self.noise)
-        self._a, self._q = self._blocks[dt_s].a, self._blocks[dt_s].q
-        self._dt_cached = dt_s
+        self._use_reference(dt_s)
 
     def _took_step(self, g: int, fused: FusedStep) -> None:
         """Group ``g`` updated by ``fused``: move along its path; freeze on convergence."""
@@ -686,13 +693,8 @@ class _Source:
         """The group took a general (exact) step with every row updated."""
         if self.pending:
             self.pending = False
-            self.path = start_path(
-                bank.noise,
-                bank.r_mm2,
-                bank.p0.diagonal(),
-                bank.covariance_interval_s,
-                bank._blocks[bank.covariance_interval_s],
-            )
+            # This step ran at the bank's reference: only that interval's own path.
+            self.path = bank._start_path()
             self.step = 1
         elif self.path is not None:
             self.step += 1
