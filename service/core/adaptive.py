@@ -27,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from .kalman import FilterBank, StepResult
+from .kalman import FilterBank, Proposal, StepResult
 from .noise import ProcessNoise
 
 FloatArray = NDArray[np.float64]
@@ -191,6 +191,21 @@ def _q00(noise: ProcessNoise, dt_s: float) -> float:
     return value
 
 
+class PairProposal(NamedTuple):
+    """Both banks' steps of one frame, computed and not taken
+    (``MotionAdaptiveFilter.propose``).
+
+    Attributes:
+        moving: the moving bank's step.
+        still: the still bank's, or None while it waits to be restarted.
+        output_nis: NIS of the bank that was the output before this frame, (N,).
+    """
+
+    moving: Proposal
+    still: Proposal | None
+    output_nis: FloatArray
+
+
 class MotionAdaptiveFilter:
     """Two filter banks over the same measurements and a still/moving switch.
 
@@ -238,16 +253,46 @@ class MotionAdaptiveFilter:
 
     def step(self, z_mm: FloatArray, dt_s: float) -> StepResult:
         """Step both banks on ``z_mm`` (N, 3) and return the output bank's result."""
-        result = self._step(z_mm, dt_s)
+        moving = self.moving_bank.step(z_mm, dt_s)
+        # Moving, with the still bank waiting to be restarted: it is not stepped, which
+        # also spares the frame a second filter step.
+        still = self.still.step(z_mm, dt_s) if self._settled >= 0 else None
+        return self._switch(moving, still)
+
+    def propose(self, z_mm: FloatArray, dt_s: float) -> PairProposal | None:
+        """Both banks' steps as single products, not taken (``FilterBank.propose``).
+
+        ``output_nis`` is the NIS of the bank that is the output before this frame, the
+        one whose prediction the spike gate judges. None when either bank needs
+        another step.
+        """
+        moving = self.moving_bank.propose(z_mm, dt_s)
+        if moving is None:
+            return None
+        if self._settled < 0:
+            return PairProposal(moving, None, moving.result.nis)
+        still = self.still.propose(z_mm, dt_s)
+        if still is None:
+            return None
+        output = moving if self.moving else still
+        return PairProposal(moving, still, output.result.nis)
+
+    def take(self, proposal: PairProposal) -> StepResult:
+        """Take both steps of ``proposal`` and return the output bank's result."""
+        moving = self.moving_bank.take(proposal.moving)
+        still = self.still.take(proposal.still) if proposal.still is not None else None
+        return self._switch(moving, still)
+
+    def _switch(self, moving: StepResult, still: StepResult | None) -> StepResult:
+        """Decide still or moving from this frame's results (``still`` None: that bank
+        was not stepped) and return the output bank's."""
+        result = self._decide(moving, still)
         self.still_run = 0 if self.moving else self.still_run + 1
         return result
 
-    def _step(self, z_mm: FloatArray, dt_s: float) -> StepResult:
-        moving = self.moving_bank.step(z_mm, dt_s)
+    def _decide(self, moving: StepResult, still: StepResult | None) -> StepResult:
         s = self.settings
-        if self._settled < 0:
-            # Moving, and the still bank is waiting to be restarted: it is not stepped,
-            # which also spares the frame a second filter step.
+        if still is None:
             self._slow_frames = (
                 self._slow_frames + 1 if _median_speed(moving) < s.still_speed_mm_s else 0
             )
@@ -256,7 +301,6 @@ class MotionAdaptiveFilter:
                 self.motion_stat = float("nan")
                 self._settled = 0
             return moving
-        still = self.still.step(z_mm, dt_s)
         frame_stat = trimmed_mean_nis(still.nis)
         if math.isfinite(frame_stat):
             if math.isfinite(self.motion_stat):

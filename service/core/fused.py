@@ -40,9 +40,32 @@ WIDTH = 18
 #: Longest start path kept (steps); beyond it, banks build their own steps. The paper's
 #: Q converges in ~4000 steps at 200 fps; 12 000 is a minute at 200 fps.
 MAX_PATH_STEPS = 12_000
-#: Configurations, and intervals per configuration, whose start paths are kept (a path
-#: is ~0.6 KB per step).
+#: Configurations, and intervals per configuration, whose start paths are kept.
 _MAX_PATHS = 8
+#: Steps kept over all start paths (~3 KB each, so ~50 MB): the paper's Q and the white
+#: jerk model of one configuration keep ~4200; beyond it, banks build their steps.
+MAX_KEPT_STEPS = 16_000
+
+
+class _StepCount:
+    """How many steps the start paths keep, against ``MAX_KEPT_STEPS``.
+
+    Counted loosely under threads (two banks may both take the last place): it bounds
+    memory, not an exact number.
+    """
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def take(self) -> bool:
+        """Count one more kept step; False if the budget is spent."""
+        if self.count >= MAX_KEPT_STEPS:
+            return False
+        self.count += 1
+        return True
+
+
+_kept = _StepCount()
 
 # Where the per-axis parts sit in the fused matrix, as flat indices: the state block of
 # axis ``i`` is rows and columns 3i..3i+2, its measurement row is 9 + i.
@@ -152,34 +175,36 @@ class FusedStep(NamedTuple):
 class StartPath:
     """The shared covariance path of banks whose filters all started on one frame.
 
-    ``step(j, p)`` is the step out of ``P_j`` (``P_0`` = the configured ``P0``): its gain
-    computed from ``p`` (the caller's own ``P_j``, equal to the path's) by the first
-    bank to get there, kept, and laid out again for the others (the gain is a tenth of
-    the matrix's size; laying it out costs a fifth of computing it). ``frozen`` is the
-    step every bank keeps once the path has converged. Safe to share between threads:
-    gains are only ever added, with ``dict.setdefault`` (atomic), so two banks racing to
-    build step ``j`` both get the one that was stored first, and the two are equal.
+    ``step(j, p)`` is the step out of ``P_j`` (``P_0`` = the configured ``P0``): built
+    from ``p`` (the caller's own ``P_j``, equal to the path's) by the first bank to get
+    there, kept, and handed to the others as it is (laying a gain out as a matrix costs
+    as much as the rest of a bank's step, so the matrix is what is kept, ~3 KB a step,
+    within ``MAX_KEPT_STEPS`` for all paths). ``frozen`` is the step every bank keeps
+    once the path has converged. Safe to share between threads: steps are only ever
+    added, with ``dict.setdefault`` (atomic), so two banks racing to build step ``j``
+    both get the one that was stored first, and the two are equal.
     """
 
     def __init__(self, r_mm2: FloatArray, blocks: Blocks, dt_s: float) -> None:
         self.dt_s = dt_s
         self._r_mm2 = r_mm2
         self._blocks = blocks
-        self._gains: dict[int, Gain] = {}
+        self._steps: dict[int, FusedStep] = {}
         self._frozen: dict[int, FusedStep] = {}
 
     def step(self, j: int, p: FloatArray) -> FusedStep:
         """The step out of ``P_j``; ``p`` is ``P_j`` per axis (3, 3, 3)."""
-        gain = self._gains.get(j)
-        if gain is None:
-            gain = Gain.out_of(p, self._r_mm2, self._blocks)
-            if j < MAX_PATH_STEPS:
-                gain = self._gains.setdefault(j, gain)
-        return FusedStep.of(gain, self._blocks)
+        found = self._steps.get(j)
+        if found is not None:
+            return found
+        fused = FusedStep.out_of(p, self._r_mm2, self._blocks)
+        if j < MAX_PATH_STEPS and _kept.take():
+            fused = self._steps.setdefault(j, fused)
+        return fused
 
     def __len__(self) -> int:
         """Steps stored."""
-        return len(self._gains)
+        return len(self._steps)
 
     def frozen(self, p: FloatArray) -> FusedStep:
         """The step of every frame after convergence, out of the converged ``p``."""
@@ -216,7 +241,7 @@ def start_path(
         return None
     if paths is None:
         if len(_paths) >= _MAX_PATHS:
-            _paths.clear()  # banks that hold a path keep it; new ones start afresh
+            forget_paths()  # banks that hold a path keep it; new ones start afresh
         paths = _paths.setdefault(key, {})
     path = paths.get(dt_s)
     if path is None and near_rtol > 0.0:
@@ -224,6 +249,7 @@ def start_path(
         path = near[0] if near else None
     if path is None:
         if len(paths) >= _MAX_PATHS:
+            _kept.count -= sum(len(dropped) for dropped in paths.values())
             paths.clear()
         path = paths.setdefault(dt_s, StartPath(r_mm2, blocks, dt_s))
     return path
@@ -232,3 +258,4 @@ def start_path(
 def forget_paths() -> None:
     """Drop every memoised start path (benchmarks time a first stream with it)."""
     _paths.clear()
+    _kept.count = 0

@@ -107,6 +107,22 @@ class StepResult(NamedTuple):
     initialised: BoolArray
 
 
+class Proposal(NamedTuple):
+    """A step ``FilterBank.propose`` computed and the bank has not taken yet.
+
+    Attributes:
+        result: what the step reports (its ``nis`` is what a gate looks at).
+        buffer: the bank's next buffer, (N, 18).
+        fused: the step's matrix, with its posterior covariance.
+        frozen: the step is the bank's frozen one (taking it leaves ``P`` as it is).
+    """
+
+    result: StepResult
+    buffer: FloatArray
+    fused: FusedStep
+    frozen: bool
+
+
 class FilterBank:
     """``N`` independent constant-acceleration filters stepped together.
 
@@ -193,27 +209,71 @@ class FilterBank:
         """
         if z_mm.shape != self._z_shape:
             raise ValueError(f"z_mm must have shape ({self.n}, 3), got {z_mm.shape}")
+        proposal = self.propose(z_mm, dt_s)
+        if proposal is not None:
+            # The common case: one covariance for every filter, every fiducial seen.
+            return self.take(proposal)
         if dt_s != self._dt_cached:
             self._set_interval(dt_s)
-        frozen = self._steady
-        if frozen is not None:
-            # The common case: the gain has converged and stays.
-            result = self._step_fused(z_mm, frozen, *self._steady_rows)
-            if result is not None:
-                return result
-        elif self._all_live and self.pg.shape[0] == 1:
-            # One covariance for every filter, not yet converged: the same single
-            # product, with this step's matrix built first (or replayed from a path).
-            result = self._step_one_group(z_mm)
-            if result is not None:
-                return result
-        elif self.pg.shape[0]:
-            # Several groups, or rows without a filter: one product per group, as long
-            # as no group splits and nothing starts on this frame.
-            result = self._step_by_groups(z_mm)
-            if result is not None:
-                return result
+        if self._steady is None:
+            if self._all_live and self.pg.shape[0] == 1:
+                # One covariance, not yet converged, after a new interval or a start:
+                # the single product with this step's matrix built first.
+                result = self._step_one_group(z_mm)
+                if result is not None:
+                    return result
+            elif self.pg.shape[0]:
+                # Several groups, or rows without a filter: one product per group, as
+                # long as no group splits and nothing starts on this frame.
+                result = self._step_by_groups(z_mm)
+                if result is not None:
+                    return result
         return self._step_general(z_mm)
+
+    def propose(self, z_mm: FloatArray, dt_s: float) -> Proposal | None:
+        """This frame's step as a single product, computed but not taken; or None.
+
+        The step exists when every filter shares one covariance (frozen, replayed from
+        its start path, or built), every fiducial is seen (a finite row) and ``dt_s``
+        is the reference interval or jitter of it. Nothing in the bank changes until
+        ``take``: a caller can look at the innovations first (the spike gate) and, if
+        it dislikes them, ``step`` with other measurements instead. None when the frame
+        needs another step.
+        """
+        # Any non-finite coordinate (not seen) makes the sum non-finite. (Checked
+        # first: inf × 0 in the product would be NaN.)
+        if not math.isfinite(z_mm.sum()):
+            return None
+        frozen = self._steady
+        if frozen is None and not (
+            self._all_live and len(self._sources) == 1 and not self._sources[0].pending
+        ):
+            return None
+        if dt_s == self._dt_cached:
+            w = self._w
+        elif self.is_jitter(dt_s):
+            # A(dt) = A(dt_ref) · A(dt − dt_ref): the state alone moves by the small
+            # difference first (in a copy), and the product moves it by the reference.
+            w = self._advanced(transition_block(dt_s - self._dt_cached))
+        else:
+            return None
+        if frozen is not None:
+            fused, std_rows, s_rows = frozen, *self._steady_rows
+        else:
+            fused = self._next_step(0)
+            ones = self._ones
+            std_rows, s_rows = ones * fused.std_mm, ones * fused.s_mm2
+        return self._product(w, z_mm, fused, std_rows, s_rows, frozen is not None)
+
+    def take(self, proposal: Proposal) -> StepResult:
+        """Take the step ``propose`` computed on this frame, and return its result."""
+        # The product is the next buffer; earlier results keep their own arrays.
+        self._w = proposal.buffer
+        if not proposal.frozen:
+            fused = proposal.fused
+            self.pg = fused.p_next[None]
+            self._took_step(0, fused)
+        return proposal.result
 
     def is_jitter(self, dt_s: float) -> bool:
         """Whether a step of ``dt_s`` keeps the covariance's reference interval.
@@ -257,23 +317,62 @@ class FilterBank:
 
     def _advance_state(self, a: FloatArray) -> None:
         """``x ← A x`` for every filter, ``a`` (3, 3); the covariance is not touched."""
+        self._w = self._advanced(a)
+
+    def _advanced(self, a: FloatArray) -> FloatArray:
+        """A copy of the buffer with every state moved by ``a`` (3, 3)."""
         # A fresh buffer: the last result handed out views of this one.
-        self._w = self._w.copy()
-        x = self.x
+        w: FloatArray = self._w.copy()
+        x = w[:, :9].reshape(self.n, 3, 3)
         x[...] = x.dot(a.T)
+        return w
 
     # -- one covariance for every filter: the step is a single product ----------------
 
     def _step_one_group(self, z_mm: FloatArray) -> StepResult | None:
-        """The fused step of a single-group bank before its gain froze, or None."""
+        """The fused step of a single-group bank before its gain froze, or None if a
+        fiducial was not seen (then nothing but the group's source has changed)."""
         fused = self._next_step(0)
-        ones = self._ones
-        result = self._step_fused(z_mm, fused, ones * fused.std_mm, ones * fused.s_mm2)
-        if result is None:
+        if not math.isfinite(z_mm.sum()):
             return None
-        self.pg = fused.p_next[None]
-        self._took_step(0, fused)
-        return result
+        ones = self._ones
+        std_rows, s_rows = ones * fused.std_mm, ones * fused.s_mm2
+        return self.take(self._product(self._w, z_mm, fused, std_rows, s_rows, False))
+
+    def _product(
+        self,
+        w: FloatArray,
+        z_mm: FloatArray,
+        fused: FusedStep,
+        std_rows: FloatArray,
+        s_rows: FloatArray,
+        frozen: bool,
+    ) -> Proposal:
+        """The step of every filter by one fused matrix out of the buffer ``w`` (N, 18),
+        every row of ``z_mm`` finite; ``std_rows`` and ``s_rows`` (N, 3) are the result's."""
+        w[:, 9:12] = z_mm
+        # [x_k | 0 | y_k | S⁻¹ y_k] = [x_{k-1} | z_k | · | ·] · G, where per axis
+        #   x_k = (I − K H) A x_{k-1} + K z_k   (= x⁻ + K (z − H x⁻), x⁻ = A x_{k-1})
+        #   y_k = z_k − H A x_{k-1}             (the innovation)
+        # ``ndarray.dot`` rather than ``@``: for these tiny operands the call overhead
+        # dominates, and ``dot`` reaches BLAS with about half of it (measured).
+        out = w.dot(fused.g)
+        y = out[:, 12:15]
+        # Positional: keyword construction of a NamedTuple costs ~0.4 µs, a tenth of
+        # this whole step at N = 4.
+        result = StepResult(
+            out[:, 0:9:3],  # position_mm
+            out[:, 1:9:3],  # velocity_mm_s
+            std_rows,  # std_mm
+            y,  # innovation_mm
+            s_rows,  # innovation_var_mm2
+            # NIS = yᵀ S⁻¹ y  (S diagonal across axes): one row-wise dot, the product
+            # having already scaled the second factor
+            _row_dot(y, out[:, 15:]),
+            self._all_true,  # updated
+            self._all_false,  # initialised
+        )
+        return Proposal(result, out, fused, frozen)
 
     def _next_step(self, g: int) -> FusedStep:
         """Group ``g``'s fused step for this frame: frozen, replayed or built."""
@@ -425,42 +524,6 @@ class FilterBank:
             self._merge_groups()
             self._after_regroup()
         return result
-
-    def _step_fused(
-        self, z_mm: FloatArray, fused: FusedStep, std_rows: FloatArray, s_rows: FloatArray
-    ) -> StepResult | None:
-        """The step of every filter by one fused matrix, or None (the state unchanged)
-        if a fiducial was not seen. ``std_rows`` and ``s_rows`` (N, 3) are the result's."""
-        # ``ndarray.dot`` rather than ``@``: for these tiny operands the call overhead
-        # dominates, and ``dot`` reaches BLAS with about half of it (measured).
-        # Any non-finite coordinate (not seen) makes the sum non-finite: the general step
-        # takes the frame. (Checked first: inf × 0 in the product would be NaN.)
-        if not math.isfinite(z_mm.sum()):
-            return None
-        w = self._w
-        w[:, 9:12] = z_mm
-        # [x_k | 0 | y_k | S⁻¹ y_k] = [x_{k-1} | z_k | · | ·] · G, where per axis
-        #   x_k = (I − K H) A x_{k-1} + K z_k   (= x⁻ + K (z − H x⁻), x⁻ = A x_{k-1})
-        #   y_k = z_k − H A x_{k-1}             (the innovation)
-        out = w.dot(fused.g)
-        y = out[:, 12:15]
-        # NIS = yᵀ S⁻¹ y  (S diagonal across axes): one row-wise dot, the product
-        # having already scaled the second factor
-        nis = _row_dot(y, out[:, 15:])
-        # The product is the next buffer; earlier results keep their own arrays.
-        self._w = out
-        # Positional: keyword construction of a NamedTuple costs ~0.4 µs, a tenth of
-        # this whole step at N = 4.
-        return StepResult(
-            out[:, 0:9:3],  # position_mm
-            out[:, 1:9:3],  # velocity_mm_s
-            std_rows,  # std_mm
-            y,  # innovation_mm
-            s_rows,  # innovation_var_mm2
-            nis,
-            self._all_true,  # updated
-            self._all_false,  # initialised
-        )
 
     # -- any other step: missing fiducials, restarts, several covariance groups ----------
 

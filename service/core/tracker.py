@@ -7,7 +7,9 @@ holds no notion of seq, keys, clocks or alerts; the pipeline (``service/pipeline
 edge-detects those judgements into alerts and calls ``reset`` when it declares a
 fiducial lost. The order of one step:
 
-1. predict every filter and gate single-frame spikes (``occlusion.gate_rows``);
+1. predict every filter and gate single-frame spikes (``occlusion.gate_rows``); on
+   the usual frame the filter's proposed step answers the gate, since its innovations
+   are the predictions' errors, and is taken as it is;
 2. step the filter (one bank, or the still/moving pair of ``adaptive``);
 3. with geometry, ``array_judge.ArrayJudge``: the occlusion tests name a shifted
    fiducial, the pose is fitted to the trusted filtered positions and the others are
@@ -172,24 +174,24 @@ class ArrayTracker:
         n = self.n
         self._frame = frame = self._frame + 1
         rejected = self._no_rows
-        if self.gate is not None:
-            gate = self.gate
-            prior = self._prior(self._output_bank(), dt_s)
-            y = z_mm - prior.position_mm
-            nis_pred: list[float] = (y * y / prior.var_mm2).sum(axis=1).tolist()
-            level = gate.nis_gate
-            # The usual frame: every prediction within the gate (a NaN fails too).
-            if self._any_over or not all(value <= level for value in nis_pred):
-                rejected = self._gate(nis_pred, gate, frame)
-                if any(rejected):
-                    z_mm = z_mm.copy()
-                    z_mm[np.array(rejected)] = np.nan
-        if self.adaptive is not None:
-            result = self.adaptive.step(z_mm, dt_s)
-            output = self.adaptive.output_bank
-        else:
-            result = self.bank.step(z_mm, dt_s)
-            output = self.bank
+        result = self._usual_step(z_mm, dt_s)
+        if result is None:
+            if self.gate is not None:
+                gate = self.gate
+                prior = self._prior(self._output_bank(), dt_s)
+                y = z_mm - prior.position_mm
+                nis_pred: list[float] = (y * y / prior.var_mm2).sum(axis=1).tolist()
+                # Every prediction within the gate (a NaN fails too): nothing to reject.
+                if self._any_over or not all(value <= gate.nis_gate for value in nis_pred):
+                    rejected = self._gate(nis_pred, gate, frame)
+                    if any(rejected):
+                        z_mm = z_mm.copy()
+                        z_mm[np.array(rejected)] = np.nan
+            if self.adaptive is not None:
+                result = self.adaptive.step(z_mm, dt_s)
+            else:
+                result = self.bank.step(z_mm, dt_s)
+        output = self._output_bank()
         if rejected is self._no_rows and result.updated.all():
             # Every filter live and updated: TRACKING throughout, nothing coasts.
             status = self._all_tracking
@@ -235,6 +237,27 @@ class ArrayTracker:
             geometry_alarm=verdict.geometry_alarm,
             moving=moving,
         )
+
+    def _usual_step(self, z_mm: FloatArray, dt_s: float) -> StepResult | None:
+        """The usual frame's filter step, or None if this frame needs the gate's verdict.
+
+        The usual frame: every fiducial seen, each bank one product, and every
+        innovation of the output bank inside the gate with no gate run pending. Its
+        innovation is the gate's prediction error (``y = z − H A x`` with the same
+        ``S``), so the proposed step answers the gate and is taken as it is.
+        """
+        gate = self.gate
+        if gate is None or self._any_over:
+            return None
+        if self.adaptive is not None:
+            pair = self.adaptive.propose(z_mm, dt_s)
+            if pair is None or not _within(pair.output_nis, gate.nis_gate):
+                return None
+            return self.adaptive.take(pair)
+        single = self.bank.propose(z_mm, dt_s)
+        if single is None or not _within(single.result.nis, gate.nis_gate):
+            return None
+        return self.bank.take(single)
 
     def _gate(self, nis_pred: list[float], gate: GateSettings, frame: int) -> list[bool]:
         """The spike gate's verdict per fiducial, and its consecutive-over counters."""
@@ -282,3 +305,8 @@ class ArrayTracker:
         )
 
     # -- geometry: occlusion, pose, reconstruction ----------------------------------------
+
+
+def _within(nis: FloatArray, level: float) -> bool:
+    """Every NIS at most ``level`` (a NaN is not)."""
+    return all(value <= level for value in nis.tolist())

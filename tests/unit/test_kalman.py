@@ -16,7 +16,7 @@ from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
 from kf_service.core import FilterBank, PaperNoise, ProcessNoise, WhiteJerkNoise, fused
-from kf_service.core.kalman import DT_JITTER_RTOL
+from kf_service.core.kalman import DT_JITTER_RTOL, Proposal
 from kf_service.core.noise import transition_block
 from kf_service.core.textbook import H, TextbookFilter, process_noise_9, transition_9
 
@@ -93,7 +93,7 @@ class PathCounter:
         self.left_steady = 0
         self.merges = 0
         self.max_groups = 0
-        step, fused, merge = bank.step, bank._step_fused, bank._merge_groups
+        step, take, merge = bank.step, bank.take, bank._merge_groups
         by_groups = bank._step_by_groups
 
         def counted_step(z: FloatArray, dt_s: float) -> object:
@@ -102,11 +102,9 @@ class PathCounter:
             self.left_steady += was_steady and bank._steady is None
             return result
 
-        def counted_fused(z: FloatArray, step: object, *rows: object) -> object:
-            frozen = step is bank._steady
-            result = fused(z, step, *rows)  # type: ignore[arg-type]
-            self.steady_steps += frozen and result is not None
-            return result
+        def counted_take(proposal: Proposal) -> object:
+            self.steady_steps += proposal.frozen
+            return take(proposal)
 
         def counted_by_groups(z: FloatArray) -> object:
             result = by_groups(z)
@@ -120,7 +118,7 @@ class PathCounter:
             self.merges += bank.pg.shape[0] < before
 
         bank.step = counted_step  # type: ignore[method-assign,assignment]
-        bank._step_fused = counted_fused  # type: ignore[method-assign,assignment]
+        bank.take = counted_take  # type: ignore[method-assign,assignment]
         bank._merge_groups = counted_merge  # type: ignore[method-assign]
         bank._step_by_groups = counted_by_groups  # type: ignore[method-assign,assignment]
 
@@ -545,3 +543,42 @@ def test_fiducial_missing_for_a_while_coasts_exactly_and_merges_back() -> None:
             assert result.updated[i] == np.isfinite(tb.nis)
     assert set(groups[10:60]) == {2}
     assert groups[-1] == 1 and bank._steady is not None
+
+
+@pytest.mark.parametrize("frames", [5, 400])  # before and after the gain froze
+def test_a_proposal_changes_nothing_until_it_is_taken(frames: int) -> None:
+    # Two banks on the same jittering stream. On each of the last frames one of them is
+    # first asked for a proposal on a spiky frame that it then drops, as the gate does:
+    # both must go on bit for bit alike, and a proposal taken must be that step.
+    rng = np.random.default_rng(5)
+    noise = WhiteJerkNoise(1e4)
+    kept, asked = FilterBank(4, noise, R_MM2, P0_DIAG), FilterBank(4, noise, R_MM2, P0_DIAG)
+    dts = 0.005 + rng.uniform(-20e-6, 20e-6, frames + 20)
+    z = rng.normal(size=(frames + 20, 4, 3)) * 0.15
+    proposals = 0
+    for k in range(frames + 20):
+        if k >= frames:
+            spiky = z[k] + 5.0
+            dropped = asked.propose(spiky, float(dts[k]))
+            proposals += dropped is not None
+            taken = asked.propose(z[k], float(dts[k]))
+            assert taken is not None
+            result = asked.take(taken)
+        else:
+            result = asked.step(z[k], float(dts[k]))
+        reference = kept.step(z[k], float(dts[k]))
+        np.testing.assert_array_equal(result.position_mm, reference.position_mm)
+        np.testing.assert_array_equal(result.nis, reference.nis)
+        np.testing.assert_array_equal(asked.pg, kept.pg)
+    assert proposals == 20
+    assert (asked._steady is not None) == (frames > 100)
+
+
+def test_no_proposal_for_an_unseen_fiducial_or_a_new_interval() -> None:
+    bank, rng = converged_bank(4)
+    z = rng.normal(size=(4, 3))
+    assert bank.propose(z, 0.005) is not None
+    assert bank.propose(z, 0.0051) is not None  # jitter of the reference
+    assert bank.propose(z, 0.010) is None  # a dropped frame: the covariance moves
+    z[1, 2] = np.inf
+    assert bank.propose(z, 0.005) is None
