@@ -9,6 +9,7 @@ one (seq, t_ns, resync) live with the stream's state in ``pipeline.py``.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -44,12 +45,24 @@ class FrameRejectedError(Exception):
         self.detail = detail
 
 
-def check_frame(frame: RawFrame) -> tuple[list[int], FloatArray, BoolArray]:
-    """Reject frames that are well-formed but impossible; else their measurements.
+class Measurements(NamedTuple):
+    """The measurements of an accepted frame, in frame order.
 
-    Returns:
-        The fiducial ids in frame order, their positions (M, 3) mm with NaN rows for
-        fiducials not seen, and which rows were seen (M,).
+    Attributes:
+        ids: fiducial ids.
+        z_mm: positions (M, 3), mm, NaN rows for fiducials not seen.
+        seen: which rows were seen, (M,).
+        all_seen: every row was.
+    """
+
+    ids: list[int]
+    z_mm: FloatArray
+    seen: BoolArray
+    all_seen: bool
+
+
+def check_frame(frame: RawFrame) -> Measurements:
+    """Reject frames that are well-formed but impossible; else their measurements.
 
     Raises:
         FrameRejectedError: ``malformed`` (version) or ``invalid`` (values).
@@ -86,4 +99,4 @@ def check_frame(frame: RawFrame) -> tuple[list[int], FloatArray, BoolArray]:
         raise FrameRejectedError(
             "invalid", f"fiducials {bad}: coordinate non-finite or beyond ±10 m"
         )
-    return ids, np.array(rows), np.array(seen)
+    return Measurements(ids, np.array(rows), np.array(seen), all(seen))

@@ -133,7 +133,7 @@ class ArrayPipeline:
         """Accept or reject ``frame``; ``arrival_ns`` is the service's monotonic clock."""
         outcome = FrameOutcome()
         try:
-            ids, z_frame, seen_frame = check_frame(frame)
+            ids, z_frame, seen_frame, all_seen = check_frame(frame)
             ids, z_frame, seen_frame, outcome.ignored_ids = self._known(ids, z_frame, seen_frame)
         except FrameRejectedError as rejected:
             outcome.rejected = rejected
@@ -164,7 +164,8 @@ class ArrayPipeline:
             z_mm = np.full((len(self.ids), 3), np.nan)
             z_mm[rows] = z_frame
             seen = ~np.isnan(z_mm[:, 0])
-        if self._absence_state or not seen.all():
+            all_seen = bool(seen.all())
+        if self._absence_state or not all_seen:
             outcome.alerts += self._absence_alerts(frame, seen, gap)
         assert self._tracker is not None
         result = self._tracker.step(z_mm, dt_s)

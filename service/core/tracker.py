@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,9 +47,10 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 
-@dataclass(frozen=True)
-class TrackResult:
+class TrackResult(NamedTuple):
     """One frame's output for an array of ``N`` fiducials.
+
+    A NamedTuple rather than a frozen dataclass: built on every frame, it costs a third.
 
     Attributes:
         position_mm: published position, (N, 3); NaN where no estimate exists.
@@ -175,6 +177,7 @@ class ArrayTracker:
         self._frame = frame = self._frame + 1
         rejected = self._no_rows
         result = self._usual_step(z_mm, dt_s)
+        usual = result is not None
         if result is None:
             if self.gate is not None:
                 gate = self.gate
@@ -192,7 +195,7 @@ class ArrayTracker:
             else:
                 result = self.bank.step(z_mm, dt_s)
         output = self._output_bank()
-        if rejected is self._no_rows and result.updated.all():
+        if usual or (rejected is self._no_rows and result.updated.all()):
             # Every filter live and updated: TRACKING throughout, nothing coasts.
             status = self._all_tracking
             self._last_used = [frame] * n
