@@ -17,7 +17,6 @@ from numpy.typing import NDArray
 from .wire import PROTOCOL_VERSION, RawFrame
 
 FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 #: Coordinates beyond this are not a tracker's measurement (mm, any axis).
 MAX_ABS_COORD_MM = 10_000.0
@@ -51,13 +50,13 @@ class Measurements(NamedTuple):
     Attributes:
         ids: fiducial ids.
         z_mm: positions (M, 3), mm, NaN rows for fiducials not seen.
-        seen: which rows were seen, (M,).
+        seen: which rows were seen, M flags.
         all_seen: every row was.
     """
 
     ids: list[int]
     z_mm: FloatArray
-    seen: BoolArray
+    seen: list[bool]
     all_seen: bool
 
 
@@ -99,4 +98,4 @@ def check_frame(frame: RawFrame) -> Measurements:
         raise FrameRejectedError(
             "invalid", f"fiducials {bad}: coordinate non-finite or beyond ±10 m"
         )
-    return Measurements(ids, np.array(rows), np.array(seen), all(seen))
+    return Measurements(ids, np.array(rows), seen, all(seen))

@@ -58,7 +58,6 @@ SEVERITY: dict[AlertKind, Severity] = {
 
 TrackerFactory = Callable[[list[int]], ArrayTracker]
 FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 
 @dataclass
@@ -163,8 +162,8 @@ class ArrayPipeline:
             rows = [self._row[i] for i in ids]
             z_mm = np.full((len(self.ids), 3), np.nan)
             z_mm[rows] = z_frame
-            seen = ~np.isnan(z_mm[:, 0])
-            all_seen = bool(seen.all())
+            seen = np.isfinite(z_mm[:, 0]).tolist()
+            all_seen = all(seen)
         if self._absence_state or not all_seen:
             outcome.alerts += self._absence_alerts(frame, seen, gap)
         assert self._tracker is not None
@@ -206,17 +205,18 @@ class ArrayPipeline:
     # -- acceptance ---------------------------------------------------------------------
 
     def _known(
-        self, ids: list[int], z_mm: FloatArray, seen: BoolArray
-    ) -> tuple[list[int], FloatArray, BoolArray, list[int]]:
+        self, ids: list[int], z_mm: FloatArray, seen: list[bool]
+    ) -> tuple[list[int], FloatArray, list[bool], list[int]]:
         """Drop ids outside the configured geometry; refuse a stream that grows too big."""
         if self._fixed_ids is not None:
             unknown = [i for i in ids if i not in self._fixed_ids]
             if unknown:
-                keep = np.array([i not in unknown for i in ids])
+                keep = [i not in unknown for i in ids]
                 kept = [i for i in ids if i not in unknown]
                 if not kept:
                     raise FrameRejectedError("invalid", f"no configured fiducial in {ids}")
-                return kept, z_mm[keep], seen[keep], unknown
+                kept_seen = [s for s, k in zip(seen, keep, strict=True) if k]
+                return kept, z_mm[np.array(keep)], kept_seen, unknown
             return ids, z_mm, seen, []
         new = sum(i not in self._row for i in ids)
         if new and len(self.ids) + new > MAX_FIDUCIALS:
@@ -305,7 +305,7 @@ class ArrayPipeline:
             self.active.pop((kind, fiducial), None)
         return alert
 
-    def _absence_alerts(self, frame: RawFrame, seen: BoolArray, gap: int) -> list[Alert]:
+    def _absence_alerts(self, frame: RawFrame, seen: list[bool], gap: int) -> list[Alert]:
         """``missing`` and ``lost`` edges; resets the filters of newly lost fiducials.
 
         Only called when a fiducial is absent now or was absent before: a frame with

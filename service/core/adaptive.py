@@ -266,12 +266,14 @@ class MotionAdaptiveFilter:
         one whose prediction the spike gate judges. None when either bank needs
         another step.
         """
-        moving = self.moving_bank.propose(z_mm, dt_s)
+        if not math.isfinite(z_mm.sum()):  # some fiducial not seen: checked once for both
+            return None
+        moving = self.moving_bank.propose_seen(z_mm, dt_s)
         if moving is None:
             return None
         if self._settled < 0:
             return PairProposal(moving, None, moving.result.nis)
-        still = self.still.propose(z_mm, dt_s)
+        still = self.still.propose_seen(z_mm, dt_s)
         if still is None:
             return None
         output = moving if self.moving else still

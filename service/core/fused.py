@@ -145,6 +145,7 @@ class FusedStep(NamedTuple):
         std_mm: position std after the step per axis, (3,), mm.
         s_mm2: the step's innovation variance per axis, (3,), mm².
         converged: the step moved the covariance by less than ``MERGE_RTOL``.
+        by_rows: ``rows(n)`` already made, by ``n``.
     """
 
     g: FloatArray
@@ -152,6 +153,21 @@ class FusedStep(NamedTuple):
     std_mm: FloatArray
     s_mm2: FloatArray
     converged: bool
+    by_rows: dict[int, tuple[FloatArray, FloatArray]]
+
+    def rows(self, n: int) -> tuple[FloatArray, FloatArray]:
+        """``std_mm`` and ``s_mm2`` repeated for ``n`` fiducials, (n, 3) each, read-only.
+
+        Made once per step and size: a step replayed from a start path by many banks,
+        or frozen, hands the same rows out with every result.
+        """
+        found = self.by_rows.get(n)
+        if found is None:
+            ones = np.ones((n, 1))
+            std_rows, s_rows = ones * self.std_mm, ones * self.s_mm2
+            std_rows.flags.writeable = s_rows.flags.writeable = False
+            found = self.by_rows.setdefault(n, (std_rows, s_rows))
+        return found
 
     @staticmethod
     def out_of(p: FloatArray, r_mm2: FloatArray, blocks: Blocks) -> FusedStep:
@@ -169,7 +185,8 @@ class FusedStep(NamedTuple):
         flat[_GAIN_ROWS] = k.ravel()
         # S⁻¹ y beside y
         g[:, 15:] = blocks.template[:, 12:15] / s
-        return FusedStep(g, gain.p_next, np.sqrt(gain.p_next[:, 0, 0]), s, gain.converged)
+        std = np.sqrt(gain.p_next[:, 0, 0])
+        return FusedStep(g, gain.p_next, std, s, gain.converged, {})
 
 
 class StartPath:

@@ -169,13 +169,10 @@ class FilterBank:
         self._members: list[IntArray] = []
         self._member_rows: list[list[int]] = []
         self._dead: list[int] = list(range(n))
-        # The fast path of a single group with every filter live and its gain frozen:
-        # that step and its std and S rows (read-only, handed out with every result).
+        # The fast path of a single group with every filter live and its gain frozen.
         self._steady: FusedStep | None = None
-        self._steady_rows = (np.empty((n, 3)), np.empty((n, 3)))
         self._all_true = np.broadcast_to(True, (n,))
         self._all_false = np.broadcast_to(False, (n,))
-        self._ones = np.ones((n, 1))
 
     # -- public -------------------------------------------------------------------
 
@@ -244,6 +241,11 @@ class FilterBank:
         # first: inf × 0 in the product would be NaN.)
         if not math.isfinite(z_mm.sum()):
             return None
+        return self.propose_seen(z_mm, dt_s)
+
+    def propose_seen(self, z_mm: FloatArray, dt_s: float) -> Proposal | None:
+        """``propose`` for ``z_mm`` that the caller knows is finite throughout (several
+        banks on one frame check it once)."""
         frozen = self._steady
         if frozen is None and not (
             self._all_live and len(self._sources) == 1 and not self._sources[0].pending
@@ -254,15 +256,11 @@ class FilterBank:
         elif self.is_jitter(dt_s):
             # A(dt) = A(dt_ref) · A(dt − dt_ref): the state alone moves by the small
             # difference first (in a copy), and the product moves it by the reference.
-            w = self._advanced(transition_block(dt_s - self._dt_cached))
+            w = self._advanced(_jitter_block(dt_s - self._dt_cached))
         else:
             return None
-        if frozen is not None:
-            fused, std_rows, s_rows = frozen, *self._steady_rows
-        else:
-            fused = self._next_step(0)
-            ones = self._ones
-            std_rows, s_rows = ones * fused.std_mm, ones * fused.s_mm2
+        fused = frozen if frozen is not None else self._next_step(0)
+        std_rows, s_rows = fused.rows(self.n)
         return self._product(w, z_mm, fused, std_rows, s_rows, frozen is not None)
 
     def take(self, proposal: Proposal) -> StepResult:
@@ -335,8 +333,7 @@ class FilterBank:
         fused = self._next_step(0)
         if not math.isfinite(z_mm.sum()):
             return None
-        ones = self._ones
-        std_rows, s_rows = ones * fused.std_mm, ones * fused.s_mm2
+        std_rows, s_rows = fused.rows(self.n)
         return self.take(self._product(self._w, z_mm, fused, std_rows, s_rows, False))
 
     def _product(
@@ -447,12 +444,6 @@ class FilterBank:
         if frozen is self._steady:
             return
         self._steady = frozen
-        if frozen is not None:
-            ones = self._ones
-            std_rows, s_rows = ones * frozen.std_mm, ones * frozen.s_mm2
-            # Handed out with every later result: nobody may write into them.
-            std_rows.flags.writeable = s_rows.flags.writeable = False
-            self._steady_rows = (std_rows, s_rows)
 
     def _step_by_groups(self, z_mm: FloatArray) -> StepResult | None:
         """One product per covariance group, or None if the frame needs the general step.
@@ -729,6 +720,20 @@ class FilterBank:
         self._member_rows = members
         self._members = [np.array(rows, dtype=np.intp) for rows in members]
         self._refresh_steady()
+
+
+_last_jitter: list[tuple[float, FloatArray]] = [(math.nan, np.eye(3))]
+
+
+def _jitter_block(delta_s: float) -> FloatArray:
+    """``A(delta_s)`` (3, 3), read-only; the last one is kept, for the other banks of
+    the same frame (the two of the motion-adaptive filter move by the same jitter)."""
+    last_delta, block = _last_jitter[0]
+    if delta_s != last_delta:
+        block = transition_block(delta_s)
+        block.flags.writeable = False
+        _last_jitter[0] = (delta_s, block)  # one assignment: safe between threads
+    return block
 
 
 def _whole_microseconds(dt_s: float) -> bool:
