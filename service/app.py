@@ -23,7 +23,7 @@ from .assembly import build_tracker
 from .config import LoadedConfig
 from .pipeline import ArrayPipeline, FrameOutcome
 from .ratelimit import RateLimitedLog
-from .telemetry import Metrics
+from .telemetry import FrameCounts, Metrics
 from .transport import Bus
 from .wire import (
     RAW_DECODER,
@@ -50,6 +50,8 @@ MAX_STREAMS = 4096
 class _Stream:
     pipeline: ArrayPipeline
     publish: Callable[[bytes], None]
+    #: Its per-frame metrics, updated under ``lock``.
+    counts: FrameCounts
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
@@ -100,19 +102,21 @@ class Service:
         arrival_ns = time.perf_counter_ns()
         if not self._accepting:
             return
-        self.metrics.frames_received.inc()
         try:
             tracker, array = parse_stream_key(self.prefix, "raw", key)
             frame = RAW_DECODER.decode(payload)
         except (KeyExpressionError, msgspec.DecodeError) as exc:
+            self.metrics.count_unassigned()
             self._reject(key, FrameRejectedError("malformed", str(exc)))
             return
         try:
             stream = self._streams.get((tracker, array))
             if stream is None:
+                self.metrics.count_unassigned()
                 self._first_frame(key, tracker, array, frame, arrival_ns)
                 return
             with stream.lock:
+                stream.counts.received += 1
                 outcome = stream.pipeline.on_frame(frame, time.monotonic_ns())
                 self._emit(key, stream, frame, outcome, arrival_ns)
         except Exception:  # a bug must not take the theatre's tracking down with it
@@ -138,9 +142,10 @@ class Service:
         assert outcome.filtered is not None
         t_pub_ns = time.time_ns()
         stream.publish(encode(msgspec.structs.replace(outcome.filtered, t_pub_ns=t_pub_ns)))
-        self.metrics.frames_published.inc()
-        self.metrics.observe_processing((time.perf_counter_ns() - arrival_ns) * 1e-9)
-        self.metrics.observe_latency((t_pub_ns - frame.t_ns) * 1e-9)
+        counts = stream.counts
+        counts.published += 1
+        counts.processing.observe((time.perf_counter_ns() - arrival_ns) * 1e-9)
+        counts.latency.observe((t_pub_ns - frame.t_ns) * 1e-9)
         self._publish_alerts(stream.pipeline, outcome.alerts)
 
     def _reject(self, key: str, rejected: FrameRejectedError) -> None:
@@ -189,7 +194,7 @@ class Service:
                     self._reject(key, outcome.rejected)
                     return
                 publish = self._bus.publisher(stream_key(self.prefix, "filtered", tracker, array))
-                stream = _Stream(pipeline, publish)
+                stream = _Stream(pipeline, publish, self.metrics.stream_counts())
                 with stream.lock:
                     self._streams[(tracker, array)] = stream
                     log.info("tracking %s/%s", tracker, array)

@@ -4,14 +4,24 @@ Every family is created on an injected registry (tests build a fresh one and rea
 values with ``get_sample_value``), and every label value exists from start-up, so a
 dashboard sees zeros rather than gaps. Computed increments go through ``_finite`` so a
 NaN can never poison a counter.
+
+The four families every frame touches (received, published, processing time, age)
+are plain numbers per stream (``FrameCounts``), updated under the stream's own lock and
+summed when Prometheus scrapes: a prometheus-client ``inc`` or ``observe`` takes a lock
+of its own and costs more than the filter's step on a cold cache.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
-from typing import Any
+import threading
+from collections.abc import Callable, Iterator
+from typing import Any, cast
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+from prometheus_client import CollectorRegistry, Counter, Gauge, start_http_server
+from prometheus_client.core import CounterMetricFamily, HistogramMetricFamily, Metric
+from prometheus_client.utils import floatToGoString
 
 #: Why a raw frame was rejected (the label values of kf_frames_rejected_total).
 REJECT_REASONS = ("malformed", "invalid", "duplicate", "out_of_order")
@@ -28,17 +38,100 @@ def _finite(value: float) -> bool:
     return math.isfinite(value) and value >= 0.0
 
 
+class Buckets:
+    """A histogram's counts in plain numbers: ``counts[i]`` holds the observations in
+    ``(LATENCY_BUCKETS_S[i - 1], LATENCY_BUCKETS_S[i]]``, the last one those above."""
+
+    __slots__ = ("counts", "sum")
+
+    def __init__(self) -> None:
+        self.counts = [0] * (len(LATENCY_BUCKETS_S) + 1)
+        self.sum = 0.0
+
+    def observe(self, seconds: float) -> None:
+        """Count one observation, s (skipped unless finite and ≥ 0)."""
+        if _finite(seconds):
+            # bisect_left: the first bound ≥ seconds, as Prometheus's ``le`` is inclusive
+            self.counts[bisect.bisect_left(LATENCY_BUCKETS_S, seconds)] += 1
+            self.sum += seconds
+
+
+class FrameCounts:
+    """The per-frame metrics of one stream; its owner updates them under one lock."""
+
+    __slots__ = ("latency", "processing", "published", "received")
+
+    def __init__(self) -> None:
+        self.received = 0
+        self.published = 0
+        self.processing = Buckets()
+        self.latency = Buckets()
+
+
+class _FrameCollector:
+    """Sums every stream's ``FrameCounts`` into the four per-frame families."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._all: list[FrameCounts] = []
+
+    def add(self) -> FrameCounts:
+        counts = FrameCounts()
+        with self._lock:
+            self._all.append(counts)
+        return counts
+
+    def collect(self) -> Iterator[Metric]:
+        with self._lock:
+            every = list(self._all)
+        yield CounterMetricFamily(
+            "kf_frames_received",
+            "Raw frames received, accepted or not",
+            value=sum(c.received for c in every),
+        )
+        yield CounterMetricFamily(
+            "kf_frames_published",
+            "Filtered frames published",
+            value=sum(c.published for c in every),
+        )
+        yield _histogram(
+            "kf_processing_seconds",
+            "In-service time from sample arrival in the callback to publish returned",
+            [c.processing for c in every],
+        )
+        yield _histogram(
+            "kf_latency_seconds",
+            "Frame age at publish, t_pub_ns - t_ns (needs synchronised clocks)",
+            [c.latency for c in every],
+        )
+
+
+#: prometheus-client's own formatting of a bucket bound (untyped there), so that the
+#: ``le`` labels are those its Histogram writes.
+_le = cast(Callable[[float], str], floatToGoString)
+
+
+def _histogram(name: str, documentation: str, parts: list[Buckets]) -> HistogramMetricFamily:
+    totals = [sum(counts) for counts in zip(*(part.counts for part in parts), strict=True)]
+    cumulative, buckets = 0, []
+    for bound, count in zip((*LATENCY_BUCKETS_S, math.inf), totals, strict=True):
+        cumulative += count
+        buckets.append((_le(bound), float(cumulative)))
+    return HistogramMetricFamily(
+        name, documentation, buckets=buckets, sum_value=sum(part.sum for part in parts)
+    )
+
+
 class Metrics:
     """The metric families of one service instance, on ``registry``."""
 
     def __init__(self, registry: CollectorRegistry) -> None:
         self.registry = registry
-        self.frames_received = Counter(
-            "kf_frames_received", "Raw frames received, accepted or not", registry=registry
-        )
-        self.frames_published = Counter(
-            "kf_frames_published", "Filtered frames published", registry=registry
-        )
+        self._frames = _FrameCollector()
+        registry.register(self._frames)
+        #: Frames that belong to no stream yet (malformed, or a stream's first).
+        self.unassigned = self._frames.add()
+        self._unassigned_lock = threading.Lock()
         self.frames_rejected = Counter(
             "kf_frames_rejected",
             "Raw frames rejected as a whole, by reason",
@@ -67,37 +160,24 @@ class Metrics:
             "kf_tracked_fiducials", "Fiducials with a live filter", registry=registry
         )
         self.arrays = Gauge("kf_arrays", "(tracker, array) streams tracked", registry=registry)
-        self.processing = Histogram(
-            "kf_processing_seconds",
-            "In-service time from sample arrival in the callback to publish returned",
-            buckets=LATENCY_BUCKETS_S,
-            registry=registry,
-        )
-        self.latency = Histogram(
-            "kf_latency_seconds",
-            "Frame age at publish, t_pub_ns - t_ns (needs synchronised clocks)",
-            buckets=LATENCY_BUCKETS_S,
-            registry=registry,
-        )
         for reason in REJECT_REASONS:
             self.frames_rejected.labels(reason=reason)
         for kind in ALERT_KINDS:
             self.alerts.labels(kind=kind)
 
+    def stream_counts(self) -> FrameCounts:
+        """The per-frame counts of a new stream (its owner's lock guards them)."""
+        return self._frames.add()
+
+    def count_unassigned(self) -> None:
+        """Count a received frame that belongs to no stream (yet)."""
+        with self._unassigned_lock:
+            self.unassigned.received += 1
+
     def count_dropped(self, frames: int) -> None:
         """Add ``frames`` inferred from a seq gap."""
         if frames > 0:
             self.frames_dropped.inc(frames)
-
-    def observe_processing(self, seconds: float) -> None:
-        """Record one frame's in-service time."""
-        if _finite(seconds):
-            self.processing.observe(seconds)
-
-    def observe_latency(self, seconds: float) -> None:
-        """Record one frame's age at publish (skipped when clocks disagree: negative)."""
-        if _finite(seconds):
-            self.latency.observe(seconds)
 
 
 def serve(registry: CollectorRegistry, port: int, bind: str) -> tuple[Any, int]:
