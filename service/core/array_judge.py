@@ -469,7 +469,7 @@ class ArrayJudge:
         """The step test's statistic per fiducial, 0 where it has none (or it is infinite)."""
         # A list: the callers pick maxima among four values, cheaper in plain Python.
         return [
-            value if math.isfinite(value) else 0.0 for value in self._steps.statistic(dt_s).tolist()
+            value if math.isfinite(value) else 0.0 for value in self._steps.statistic_rows(dt_s)
         ]
 
     def _deletion_levels(self) -> FloatArray | None:

@@ -76,6 +76,10 @@ def gate_rows(
 class WindowMean:
     """Sliding mean over the last ``window`` frames of an (N, 3) signal; NaN rows skipped.
 
+    Kept in plain floats: at N = 4 a frame is twelve numbers, and each numpy call on
+    them costs more than the arithmetic. The running sums are updated in numpy's order
+    (``sum + (new − old)``), so the means are the same to the bit.
+
     Args:
         n: rows (fiducials).
         window: frames in the window, ≥ 1.
@@ -83,46 +87,85 @@ class WindowMean:
 
     def __init__(self, n: int, window: int) -> None:
         self.window = window
-        self._values = np.zeros((window, n, 3))
-        self._seen = np.zeros((window, n))
-        self._sum = np.zeros((n, 3))
-        self._count = np.zeros(n)
+        # Per slot: each row's values (zeros where unseen) and whether it was seen (1/0).
+        self._values = [[_ZERO3] * n for _ in range(window)]
+        self._seen = [[0.0] * n for _ in range(window)]
+        self._sum = [[0.0, 0.0, 0.0] for _ in range(n)]
+        self._count = [0.0] * n
         self._k = 0
 
     def push(self, values: FloatArray) -> None:
         """Add one frame, (N, 3); rows with NaN count as not seen."""
+        self.push_rows(values.tolist())
+
+    def push_rows(self, rows: list[list[float]]) -> None:
+        """``push`` of a frame given as N rows of three floats."""
         slot = self._k % self.window
-        seen: BoolArray = np.asarray(np.isfinite(values).all(axis=1))
-        clean = np.where(seen[:, None], values, 0.0)
+        old_values, old_seen = self._values[slot], self._seen[slot]
+        values: list[Vector3] = []
+        seen: list[float] = []
+        count = self._count
         # Running sums: add the new frame, drop the one that falls out of the window.
-        self._sum += clean - self._values[slot]
-        self._count += seen - self._seen[slot]
-        self._values[slot] = clean
+        for i, (row, total, old) in enumerate(zip(rows, self._sum, old_values, strict=True)):
+            x, y, z = row
+            if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+                clean, hit = (x, y, z), 1.0
+            else:
+                clean, hit = _ZERO3, 0.0
+            total[0] += clean[0] - old[0]
+            total[1] += clean[1] - old[1]
+            total[2] += clean[2] - old[2]
+            count[i] += hit - old_seen[i]
+            values.append(clean)
+            seen.append(hit)
+        self._values[slot] = values
         self._seen[slot] = seen
         self._k += 1
 
     def clear(self, rows: BoolArray) -> None:
         """Forget the history of ``rows``."""
-        self._values[:, rows, :] = 0.0
-        self._seen[:, rows] = 0.0
-        self._sum[rows] = 0.0
-        self._count[rows] = 0.0
+        for i in np.flatnonzero(rows).tolist():
+            for values, seen in zip(self._values, self._seen, strict=True):
+                values[i] = _ZERO3
+                seen[i] = 0.0
+            self._sum[i] = [0.0, 0.0, 0.0]
+            self._count[i] = 0.0
 
     @property
     def count(self) -> FloatArray:
         """Frames currently in each row's window, (N,)."""
+        return np.array(self._count)
+
+    @property
+    def count_rows(self) -> list[float]:
+        """``count`` as a list (a view of the window's own: do not modify)."""
         return self._count
 
     def mean(self) -> FloatArray:
         """The window mean per row, (N, 3); NaN for rows with no frame in the window."""
-        mean: FloatArray
-        if self._count.all():
-            # The usual case; entering ``np.errstate`` costs more than the division.
-            mean = self._sum / self._count[:, None]
-            return mean
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean = self._sum / self._count[:, None]
-        return mean
+        return np.array(self.mean_rows())
+
+    def mean_rows(self) -> list[Vector3]:
+        """``mean`` as N rows of three floats."""
+        return [
+            (_divide(x, count), _divide(y, count), _divide(z, count))
+            for (x, y, z), count in zip(self._sum, self._count, strict=True)
+        ]
+
+
+#: Three floats: one row (fiducial) of a window, mm or whitened.
+Vector3 = tuple[float, float, float]
+
+_ZERO3: Vector3 = (0.0, 0.0, 0.0)
+
+
+def _divide(total: float, count: float) -> float:
+    """``total / count`` as numpy divides floats: NaN or ±inf (not an error) for 0."""
+    if count:
+        return total / count
+    if total == 0.0 or math.isnan(total):
+        return math.nan
+    return math.copysign(math.inf, total)
 
 
 #: The soft threshold on the common displacement, in units of its own noise: a common
@@ -178,9 +221,14 @@ class StepTest:
 
     def __init__(self, n: int, window: int, r_mm2: FloatArray) -> None:
         self.window = window
-        self._r = np.asarray(r_mm2, dtype=np.float64)
+        self._r: list[float] = np.asarray(r_mm2, dtype=np.float64).tolist()
         self._z = WindowMean(n, window)
-        self._past = np.full((window + 1, n, 3, 3), np.nan)  # position, velocity, std
+        # The filter's output per frame, the last W + 1: (position, velocity, std), each
+        # N rows of three floats (NaN rows: none, or forgotten).
+        unknown = [(math.nan, math.nan, math.nan)] * n
+        self._past: list[list[list[Vector3]]] = [
+            [list(unknown), list(unknown), list(unknown)] for _ in range(window + 1)
+        ]
         self._k = 0
 
     def push(
@@ -193,15 +241,20 @@ class StepTest:
         """This frame's measurement (N, 3; NaN rows unseen) and the filter's output."""
         self._z.push(z_mm)
         self._k += 1
-        slot = self._past[self._k % (self.window + 1)]
-        slot[:, 0] = position_mm
-        slot[:, 1] = velocity_mm_s
-        slot[:, 2] = std_mm
+        self._past[self._k % (self.window + 1)] = [
+            position_mm.tolist(),
+            velocity_mm_s.tolist(),
+            std_mm.tolist(),
+        ]
 
     def clear(self, rows: BoolArray) -> None:
         """Forget ``rows`` (their filter restarted)."""
         self._z.clear(rows)
-        self._past[:, rows] = np.nan
+        unknown = (math.nan, math.nan, math.nan)
+        for i in np.flatnonzero(rows).tolist():
+            for frame in self._past:
+                for part in frame:
+                    part[i] = unknown
 
     def statistic(self, dt_s: float) -> FloatArray:
         """The step statistic per fiducial, (N,).
@@ -209,44 +262,88 @@ class StepTest:
         NaN for a fiducial whose window holds fewer than ``W/2`` frames, and for all of
         them when fewer than three have a statistic or the array itself moved.
         """
+        return np.array(self.statistic_rows(dt_s))
+
+    def statistic_rows(self, dt_s: float) -> list[float]:
+        """``statistic`` as a list.
+
+        Plain floats throughout (N rows of three axes: numpy's per-call cost would be
+        most of the time), in numpy's order of operations, so that every value is the
+        one the array version gave, to the bit.
+        """
         w = self.window
-        ref = self._past[(self._k + 1) % (w + 1)]  # the oldest: the state before the window
-        count = self._z.count
+        # The oldest frame kept: the state before the window.
+        ref_position, ref_velocity, ref_std = self._past[(self._k + 1) % (w + 1)]
         # Frames the spike gate held back are skipped: a step trips it for a frame or two,
         # and again whenever its NIS comes back across the gate, so a covered fiducial
         # must not lose its own statistic for that. Half a window still measures it.
-        full = count >= w // 2
+        half = w // 2
         # The window's measurements were taken 1 … W frames after the reference, so the
         # prediction of their mean is p_ref + v_ref · dt · (W + 1) / 2.
-        d = self._z.mean() - (ref[:, 0] + ref[:, 1] * (dt_s * (w + 1) / 2.0))
-        if not full.all():
-            d[~full] = np.nan
-        ok = np.isfinite(d).all(axis=1)
-        m = int(ok.sum())
+        lead = dt_s * (w + 1) / 2.0
+        rx, ry, rz = self._r
+        d: list[Vector3] = []
+        var: list[Vector3] = []
+        ok: list[bool] = []
+        for mean, count, p, v, s in zip(
+            self._z.mean_rows(),
+            self._z.count_rows,
+            ref_position,
+            ref_velocity,
+            ref_std,
+            strict=True,
+        ):
+            if count >= half:
+                row = (
+                    mean[0] - (p[0] + v[0] * lead),
+                    mean[1] - (p[1] + v[1] * lead),
+                    mean[2] - (p[2] + v[2] * lead),
+                )
+            else:
+                row = (math.nan, math.nan, math.nan)
+            d.append(row)
+            ok.append(math.isfinite(row[0]) and math.isfinite(row[1]) and math.isfinite(row[2]))
+            # The window mean's variance (R over the frames it holds) and the reference's.
+            held = max(count, 1.0)
+            var.append((rx / held + s[0] * s[0], ry / held + s[1] * s[1], rz / held + s[2] * s[2]))
+        m = ok.count(True)
         if m < 3:
-            return np.full(d.shape[0], np.nan)
-        # The window mean's variance (R over the frames it holds) and the reference's.
-        var = self._r / np.maximum(count, 1.0)[:, None] + ref[:, 2] ** 2
-        # Per-axis median over fiducials (sorting a few rows beats np.median's overhead);
-        # with every row usable there is nothing to select (boolean indexing copies).
-        every = m == d.shape[0]
-        ranked = np.sort(d if every else d[ok], axis=0)
-        median = ranked[m // 2] if m % 2 else 0.5 * (ranked[m // 2 - 1] + ranked[m // 2])
-        # The median's own noise, per axis, from the usable rows' mean variance.
-        noise = np.sqrt(_median_variance_factor(m) * (var if every else var[ok]).mean(axis=0))
-        common = np.sign(median) * np.maximum(np.abs(median) - COMMON_SHRINK * noise, 0.0)
-        stat: FloatArray = np.sum((d - common) ** 2 / var, axis=1)
+            return [math.nan] * len(d)
+        usable = [i for i, good in enumerate(ok) if good]
+        common = []
+        factor = _median_variance_factor(m)
+        for axis in range(3):
+            ranked = sorted(d[i][axis] for i in usable)
+            median = ranked[m // 2] if m % 2 else 0.5 * (ranked[m // 2 - 1] + ranked[m // 2])
+            # The median's own noise, from the usable rows' mean variance.
+            total = 0.0
+            for i in usable:
+                total += var[i][axis]
+            noise = math.sqrt(factor * (total / m))
+            # The median shrunk towards zero by COMMON_SHRINK times that noise.
+            common.append(math.copysign(max(abs(median) - COMMON_SHRINK * noise, 0.0), median))
+        cx, cy, cz = common
+        stat = [
+            (x - cx) * (x - cx) / vx + (y - cy) * (y - cy) / vy + (z - cz) * (z - cz) / vz
+            for (x, y, z), (vx, vy, vz) in zip(d, var, strict=True)
+        ]
         # The premise of the test is a still array: one fiducial moved against its own
         # past, the others did not. A second fiducial that moved against its own past
         # (before any common part is removed) means the array itself is moving, as at
         # the onset of a reach, where a tilt can leave one fiducial alone after the
         # common part is removed; the test then abstains.
-        raw = np.sum(d**2 / var, axis=1)
-        if not every:
-            raw = np.where(ok, raw, 0.0)
-        if np.sort(raw)[-2] > MOVED_LEVEL:
-            return np.full(d.shape[0], np.nan)
+        raw = [
+            x * x / vx + y * y / vy + z * z / vz if good else 0.0
+            for (x, y, z), (vx, vy, vz), good in zip(d, var, ok, strict=True)
+        ]
+        if _second_largest(raw) > MOVED_LEVEL:
+            return [math.nan] * len(d)
         return stat
+
+
+def _second_largest(values: list[float]) -> float:
+    """``np.sort(values)[-2]``: NaN counts as the largest, as numpy sorts it last."""
+    return sorted(values, key=lambda value: (math.isnan(value), value))[-2]
 
 
 @dataclass(frozen=True)
