@@ -134,6 +134,8 @@ class ArrayPipeline:
         try:
             ids, z_frame, seen_frame, all_seen = check_frame(frame)
             ids, z_frame, seen_frame, outcome.ignored_ids = self._known(ids, z_frame, seen_frame)
+            if outcome.ignored_ids:
+                all_seen = all(seen_frame)  # of the configured fiducials only
         except FrameRejectedError as rejected:
             outcome.rejected = rejected
             return outcome

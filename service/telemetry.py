@@ -46,6 +46,7 @@ class Buckets:
 
     def __init__(self) -> None:
         self.counts = [0] * (len(LATENCY_BUCKETS_S) + 1)
+        #: Sum of the observations, s.
         self.sum = 0.0
 
     def observe(self, seconds: float) -> None:
@@ -76,14 +77,24 @@ class _FrameCollector:
         self._all: list[FrameCounts] = []
 
     def add(self) -> FrameCounts:
+        """New counts, summed from now on."""
         counts = FrameCounts()
         with self._lock:
             self._all.append(counts)
         return counts
 
+    def describe(self) -> list[Metric]:
+        """The families' names, so that the registry refuses a second of any of them."""
+        return list(self._families([]))
+
     def collect(self) -> Iterator[Metric]:
+        """The four families, summed over every stream's counts now."""
         with self._lock:
             every = list(self._all)
+        return self._families(every)
+
+    @staticmethod
+    def _families(every: list[FrameCounts]) -> Iterator[Metric]:
         yield CounterMetricFamily(
             "kf_frames_received",
             "Raw frames received, accepted or not",
@@ -112,7 +123,8 @@ _le = cast(Callable[[float], str], floatToGoString)
 
 
 def _histogram(name: str, documentation: str, parts: list[Buckets]) -> HistogramMetricFamily:
-    totals = [sum(counts) for counts in zip(*(part.counts for part in parts), strict=True)]
+    """One histogram family out of ``parts`` added up (none: every bucket at 0)."""
+    totals = [sum(part.counts[i] for part in parts) for i in range(len(LATENCY_BUCKETS_S) + 1)]
     cumulative, buckets = 0, []
     for bound, count in zip((*LATENCY_BUCKETS_S, math.inf), totals, strict=True):
         cumulative += count

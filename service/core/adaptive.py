@@ -96,41 +96,6 @@ def predict(bank: FilterBank, dt_s: float) -> Prior:
     return Prior(position, _innovation_var(bank, dt_cov, _first_row_of_a(dt_cov)))
 
 
-class Predictor:
-    """``predict`` for one tracker's gate, with what does not change between frames kept.
-
-    The innovation variance depends only on the bank's covariance groups and the interval
-    its covariance moves by: once the gain has frozen the bank stops replacing ``pg``, so
-    the variance is computed once and reused until ``pg`` (always replaced, never written
-    in place), the row-to-group map or that interval changes. The returned variance is
-    read-only and shared between frames.
-    """
-
-    def __init__(self) -> None:
-        self._dt_state = self._dt_cov = math.nan
-        self._h_state = self._h_cov = _first_row_of_a(0.0)
-        self._bank: FilterBank | None = None
-        self._pg: FloatArray | None = None
-        self._group: list[int] = []
-        self._var = np.empty((0, 3))
-
-    def __call__(self, bank: FilterBank, dt_s: float) -> Prior:
-        """The same as ``predict(bank, dt_s)``, bit for bit."""
-        if dt_s != self._dt_state:
-            self._h_state, self._dt_state = _first_row_of_a(dt_s), dt_s
-        dt_cov = _covariance_interval(bank, dt_s)
-        if dt_cov != self._dt_cov:
-            self._h_cov, self._dt_cov = _first_row_of_a(dt_cov), dt_cov
-            self._pg = None
-        group = bank.group.tolist()
-        # Holding ``pg`` keeps its identity from being reused by a later array.
-        if bank is not self._bank or bank.pg is not self._pg or group != self._group:
-            var = _innovation_var(bank, dt_cov, self._h_cov)
-            var.flags.writeable = False
-            self._bank, self._pg, self._group, self._var = bank, bank.pg, group, var
-        return Prior(bank.x @ self._h_state, self._var)
-
-
 def _covariance_interval(bank: FilterBank, dt_s: float) -> float:
     """The interval ``bank``'s covariance will move by on a step of ``dt_s``, s.
 
@@ -268,12 +233,12 @@ class MotionAdaptiveFilter:
         """
         if not math.isfinite(z_mm.sum()):  # some fiducial not seen: checked once for both
             return None
-        moving = self.moving_bank.propose_seen(z_mm, dt_s)
+        moving = self.moving_bank.propose_finite(z_mm, dt_s)
         if moving is None:
             return None
         if self._settled < 0:
             return PairProposal(moving, None, moving.result.nis)
-        still = self.still.propose_seen(z_mm, dt_s)
+        still = self.still.propose_finite(z_mm, dt_s)
         if still is None:
             return None
         output = moving if self.moving else still

@@ -11,7 +11,8 @@ that all started on one frame and then updated on every frame at one interval is
 same for every bank with that configuration: every array that enters the camera's view
 whole, every stream that restarts, and the still model of the motion-adaptive filter
 each time it is restarted. ``start_path`` memoises it (``StartPath``): the first bank
-to reach step ``j`` builds it, later ones replay it, bit for bit the same numbers. With
+to reach step ``j`` builds it, later ones replay it (within ``MAX_KEPT_STEPS``), bit for
+bit the same numbers. With
 the paper's ``Q`` that path is ~4000 steps (20 s at 200 fps) before the gain freezes.
 
 Row-vector layout of one fiducial in the bank's buffer, 18 columns: the state
@@ -20,6 +21,7 @@ Row-vector layout of one fiducial in the bank's buffer, 18 columns: the state
 
 from __future__ import annotations
 
+import threading
 from typing import NamedTuple
 
 import numpy as np
@@ -46,26 +48,11 @@ _MAX_PATHS = 8
 #: jerk model of one configuration keep ~4200; beyond it, banks build their steps.
 MAX_KEPT_STEPS = 16_000
 
-
-class _StepCount:
-    """How many steps the start paths keep, against ``MAX_KEPT_STEPS``.
-
-    Counted loosely under threads (two banks may both take the last place): it bounds
-    memory, not an exact number.
-    """
-
-    def __init__(self) -> None:
-        self.count = 0
-
-    def take(self) -> bool:
-        """Count one more kept step; False if the budget is spent."""
-        if self.count >= MAX_KEPT_STEPS:
-            return False
-        self.count += 1
-        return True
-
-
-_kept = _StepCount()
+#: Guards the registry of start paths and the count of the steps they keep. Taken only
+#: when a step is built or a path looked up (a group starts), never on a replayed step.
+_registry_lock = threading.Lock()
+#: Steps kept by the paths in the registry (a dropped path is closed and keeps no more).
+_kept_steps = 0
 
 # Where the per-axis parts sit in the fused matrix, as flat indices: the state block of
 # axis ``i`` is rows and columns 3i..3i+2, its measurement row is 9 + i.
@@ -145,7 +132,8 @@ class FusedStep(NamedTuple):
         std_mm: position std after the step per axis, (3,), mm.
         s_mm2: the step's innovation variance per axis, (3,), mm².
         converged: the step moved the covariance by less than ``MERGE_RTOL``.
-        by_rows: ``rows(n)`` already made, by ``n``.
+        rows_by_n: the ``rows(n)`` already made, by ``n``: derived from ``std_mm`` and
+            ``s_mm2``, filled in as banks ask, shared between threads.
     """
 
     g: FloatArray
@@ -153,7 +141,7 @@ class FusedStep(NamedTuple):
     std_mm: FloatArray
     s_mm2: FloatArray
     converged: bool
-    by_rows: dict[int, tuple[FloatArray, FloatArray]]
+    rows_by_n: dict[int, tuple[FloatArray, FloatArray]]
 
     def rows(self, n: int) -> tuple[FloatArray, FloatArray]:
         """``std_mm`` and ``s_mm2`` repeated for ``n`` fiducials, (n, 3) each, read-only.
@@ -161,12 +149,12 @@ class FusedStep(NamedTuple):
         Made once per step and size: a step replayed from a start path by many banks,
         or frozen, hands the same rows out with every result.
         """
-        found = self.by_rows.get(n)
+        found = self.rows_by_n.get(n)
         if found is None:
             ones = np.ones((n, 1))
             std_rows, s_rows = ones * self.std_mm, ones * self.s_mm2
             std_rows.flags.writeable = s_rows.flags.writeable = False
-            found = self.by_rows.setdefault(n, (std_rows, s_rows))
+            found = self.rows_by_n.setdefault(n, (std_rows, s_rows))
         return found
 
     @staticmethod
@@ -197,9 +185,11 @@ class StartPath:
     there, kept, and handed to the others as it is (laying a gain out as a matrix costs
     as much as the rest of a bank's step, so the matrix is what is kept, ~3 KB a step,
     within ``MAX_KEPT_STEPS`` for all paths). ``frozen`` is the step every bank keeps
-    once the path has converged. Safe to share between threads: steps are only ever
-    added, with ``dict.setdefault`` (atomic), so two banks racing to build step ``j``
-    both get the one that was stored first, and the two are equal.
+    once the path has converged. Safe to share between threads: a replayed step is a
+    dictionary lookup, and a new one is stored under the registry's lock (two banks
+    racing to build step ``j`` both get the one stored first; the two are equal). A
+    path dropped from the registry is closed: banks that hold it replay what it has
+    and build the rest themselves.
     """
 
     def __init__(self, r_mm2: FloatArray, blocks: Blocks, dt_s: float) -> None:
@@ -208,6 +198,7 @@ class StartPath:
         self._blocks = blocks
         self._steps: dict[int, FusedStep] = {}
         self._frozen: dict[int, FusedStep] = {}
+        self.closed = False
 
     def step(self, j: int, p: FloatArray) -> FusedStep:
         """The step out of ``P_j``; ``p`` is ``P_j`` per axis (3, 3, 3)."""
@@ -215,8 +206,13 @@ class StartPath:
         if found is not None:
             return found
         fused = FusedStep.out_of(p, self._r_mm2, self._blocks)
-        if j < MAX_PATH_STEPS and _kept.take():
-            fused = self._steps.setdefault(j, fused)
+        if j < MAX_PATH_STEPS:
+            global _kept_steps
+            with _registry_lock:
+                if not self.closed and _kept_steps < MAX_KEPT_STEPS and j not in self._steps:
+                    self._steps[j] = fused
+                    _kept_steps += 1
+                fused = self._steps.get(j, fused)
         return fused
 
     def __len__(self) -> int:
@@ -253,26 +249,37 @@ def start_path(
     """
     key = (noise, tuple(r_mm2.tolist()), tuple(p0_diag.tolist()))
     try:
-        paths = _paths.get(key)
+        hash(key)
     except TypeError:
         return None
-    if paths is None:
-        if len(_paths) >= _MAX_PATHS:
-            forget_paths()  # banks that hold a path keep it; new ones start afresh
-        paths = _paths.setdefault(key, {})
-    path = paths.get(dt_s)
-    if path is None and near_rtol > 0.0:
-        near = [p for dt, p in paths.items() if abs(dt - dt_s) <= near_rtol * dt_s]
-        path = near[0] if near else None
-    if path is None:
-        if len(paths) >= _MAX_PATHS:
-            _kept.count -= sum(len(dropped) for dropped in paths.values())
-            paths.clear()
-        path = paths.setdefault(dt_s, StartPath(r_mm2, blocks, dt_s))
-    return path
+    with _registry_lock:
+        paths = _paths.get(key)
+        if paths is None:
+            if len(_paths) >= _MAX_PATHS:
+                _drop(list(_paths))  # banks that hold a path keep it; new ones start afresh
+            paths = _paths.setdefault(key, {})
+        path = paths.get(dt_s)
+        if path is None and near_rtol > 0.0:
+            near = [p for dt, p in paths.items() if abs(dt - dt_s) <= near_rtol * dt_s]
+            path = near[0] if near else None
+        if path is None:
+            if len(paths) >= _MAX_PATHS:
+                _drop([key])
+                paths = _paths.setdefault(key, {})
+            path = paths.setdefault(dt_s, StartPath(r_mm2, blocks, dt_s))
+        return path
+
+
+def _drop(keys: list[tuple[object, ...]]) -> None:
+    """Drop the paths of the configurations ``keys`` and close them (under the lock)."""
+    global _kept_steps
+    for key in keys:
+        for path in _paths.pop(key, {}).values():
+            path.closed = True
+            _kept_steps -= len(path)
 
 
 def forget_paths() -> None:
     """Drop every memoised start path (benchmarks time a first stream with it)."""
-    _paths.clear()
-    _kept.count = 0
+    with _registry_lock:
+        _drop(list(_paths))

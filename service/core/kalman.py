@@ -215,7 +215,8 @@ class FilterBank:
         if self._steady is None:
             if self._all_live and self.pg.shape[0] == 1:
                 # One covariance, not yet converged, after a new interval or a start:
-                # the single product with this step's matrix built first.
+                # the single product with this step's matrix built first (None if a
+                # fiducial is not seen).
                 result = self._step_one_group(z_mm)
                 if result is not None:
                     return result
@@ -230,22 +231,27 @@ class FilterBank:
     def propose(self, z_mm: FloatArray, dt_s: float) -> Proposal | None:
         """This frame's step as a single product, computed but not taken; or None.
 
-        The step exists when every filter shares one covariance (frozen, replayed from
-        its start path, or built), every fiducial is seen (a finite row) and ``dt_s``
-        is the reference interval or jitter of it. Nothing in the bank changes until
-        ``take``: a caller can look at the innovations first (the spike gate) and, if
-        it dislikes them, ``step`` with other measurements instead. None when the frame
-        needs another step.
+        Arguments as for ``step``: ``z_mm`` (N, 3) mm, ``dt_s`` s. The step exists when
+        every filter shares one covariance (frozen, replayed from its start path, or
+        built), every fiducial is seen (a finite row) and ``dt_s`` is the reference
+        interval or jitter of it. No filter changes until ``take``: a caller can look
+        at the innovations first (the spike gate) and, if it dislikes them, ``step``
+        with other measurements instead. (``z_mm`` is written into the buffer's scratch
+        columns, which every step overwrites before reading, and the start path may
+        gain the step, which is the same for every bank that reaches it.) None when the
+        frame needs another step.
         """
         # Any non-finite coordinate (not seen) makes the sum non-finite. (Checked
         # first: inf × 0 in the product would be NaN.)
         if not math.isfinite(z_mm.sum()):
             return None
-        return self.propose_seen(z_mm, dt_s)
+        return self.propose_finite(z_mm, dt_s)
 
-    def propose_seen(self, z_mm: FloatArray, dt_s: float) -> Proposal | None:
+    def propose_finite(self, z_mm: FloatArray, dt_s: float) -> Proposal | None:
         """``propose`` for ``z_mm`` that the caller knows is finite throughout (several
         banks on one frame check it once)."""
+        if z_mm.shape != self._z_shape:
+            raise ValueError(f"z_mm must have shape ({self.n}, 3), got {z_mm.shape}")
         frozen = self._steady
         if frozen is None and not (
             self._all_live and len(self._sources) == 1 and not self._sources[0].pending
@@ -722,6 +728,8 @@ class FilterBank:
         self._refresh_steady()
 
 
+#: The last ``(delta_s, A(delta_s))`` made by ``_jitter_block``: one slot, replaced
+#: whole (a single assignment, so threads see either the old pair or the new one).
 _last_jitter: list[tuple[float, FloatArray]] = [(math.nan, np.eye(3))]
 
 

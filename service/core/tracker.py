@@ -27,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from .adaptive import MotionAdaptiveFilter, Predictor, SwitchSettings
+from .adaptive import MotionAdaptiveFilter, SwitchSettings, predict
 from .array_judge import ArrayJudge, FrameInputs, GeometrySettings, PoseEstimate
 from .kalman import FilterBank, StepResult
 from .noise import ProcessNoise
@@ -50,7 +50,8 @@ BoolArray = NDArray[np.bool_]
 class TrackResult(NamedTuple):
     """One frame's output for an array of ``N`` fiducials.
 
-    A NamedTuple rather than a frozen dataclass: built on every frame, it costs a third.
+    A NamedTuple rather than a frozen dataclass: built on every frame, it costs a third
+    of the dataclass's construction.
 
     Attributes:
         position_mm: published position, (N, 3); NaN where no estimate exists.
@@ -132,7 +133,6 @@ class ArrayTracker:
         else:
             self.bank = FilterBank(n, noise, r_mm2, p0_diag)
         self.gate = gate
-        self._prior = Predictor()
         # Per-fiducial counters as plain lists: at N = 4, list arithmetic costs less than
         # the numpy calls it replaces, and they are read back one row at a time.
         self._over_run = [0] * n
@@ -181,7 +181,7 @@ class ArrayTracker:
         if result is None:
             if self.gate is not None:
                 gate = self.gate
-                prior = self._prior(self._output_bank(), dt_s)
+                prior = predict(self._output_bank(), dt_s)
                 y = z_mm - prior.position_mm
                 nis_pred: list[float] = (y * y / prior.var_mm2).sum(axis=1).tolist()
                 # Every prediction within the gate (a NaN fails too): nothing to reject.
@@ -257,10 +257,10 @@ class ArrayTracker:
             if pair is None or not _within(pair.output_nis, gate.nis_gate):
                 return None
             return self.adaptive.take(pair)
-        single = self.bank.propose(z_mm, dt_s)
-        if single is None or not _within(single.result.nis, gate.nis_gate):
+        proposal = self.bank.propose(z_mm, dt_s)
+        if proposal is None or not _within(proposal.result.nis, gate.nis_gate):
             return None
-        return self.bank.take(single)
+        return self.bank.take(proposal)
 
     def _gate(self, nis_pred: list[float], gate: GateSettings, frame: int) -> list[bool]:
         """The spike gate's verdict per fiducial, and its consecutive-over counters."""
@@ -306,8 +306,6 @@ class ArrayTracker:
             ],
             dtype=np.int8,
         )
-
-    # -- geometry: occlusion, pose, reconstruction ----------------------------------------
 
 
 def _within(nis: FloatArray, level: float) -> bool:

@@ -232,3 +232,42 @@ def test_fiducial_1_of_a_tetrahedral_array_meets_the_target_hand_held() -> None:
     covered = np.array([r.position_mm[0] for r in results[first + raised : end]])
     err = np.linalg.norm(covered - sc.truth_mm[first + raised : end, 0], axis=1)
     assert np.sqrt((err**2).mean()) < 0.15
+
+
+@pytest.mark.parametrize("model", ["adaptive", "white_jerk"])
+def test_the_usual_frame_shortcut_gives_what_predicting_and_gating_gives(model: str) -> None:
+    # The usual frame takes the filter's proposed step when its innovations pass the
+    # gate. A twin tracker without that shortcut (it always predicts, gates, steps)
+    # must publish the same bits on a hand-held stream with jittered intervals,
+    # spikes the gate rejects and a fiducial that goes missing, from the start
+    # (gain not frozen) to the end (frozen).
+    cfg = ServiceConfig(filter=FilterConfig.model_validate({"model": model}))
+    fast, slow = build_tracker(cfg, "array", IDS), build_tracker(cfg, "array", IDS)
+    assert fast.gate is not None
+    slow._usual_step = lambda z_mm, dt_s: None  # type: ignore[method-assign]
+    rng = np.random.default_rng(4)
+    raw = motion.generate(seed=4, duration_s=12.0).raw_mm.copy()
+    # A rejected spike splits the banks' covariance groups until they merge again
+    # (~150 frames), off the shortcut: a few, so that both paths get their share.
+    raw[[300, 900, 2000], rng.integers(0, 4, 3)] += 5.0
+    raw[1500:1530, 2] = np.nan
+    dts = 0.005 + rng.uniform(-20e-6, 20e-6, len(raw))
+    taken = 0
+    usual = fast._usual_step
+
+    def counted(z_mm: np.ndarray, dt_s: float) -> object:
+        nonlocal taken
+        result = usual(z_mm, dt_s)
+        taken += result is not None
+        return result
+
+    fast._usual_step = counted  # type: ignore[method-assign,assignment]
+    rejected = 0
+    for k, z in enumerate(raw):
+        dt = float(dts[k]) if k else 1.0
+        a, b = fast.step(z, dt), slow.step(z, dt)
+        for name in ("position_mm", "velocity_mm_s", "std_mm", "nis", "status"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        rejected += int((a.status == FiducialStatus.REJECTED).sum())
+    assert rejected >= 3  # the spikes were gated out, on the slow path
+    assert len(raw) // 2 < taken < len(raw) - 300  # and most other frames took the shortcut
