@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +32,7 @@ from .status import RECONSTRUCTED, REJECTED
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int64]
+ArrayT = TypeVar("ArrayT", bound=np.ndarray[Any, Any])
 
 #: Frames a fiducial may go unmeasured (spike rejections, a missed frame) and still
 #: enter the pose fit with its predicted position.
@@ -164,6 +165,12 @@ class ArrayJudge:
         self._eye3 = np.eye(3)
         self._inv_r: list[float] = (1.0 / np.asarray(r_mm2, dtype=np.float64)).tolist()
         self._r_info = np.diag(1.0 / np.asarray(r_mm2, dtype=np.float64))
+        # What most frames answer, shared from frame to frame (read-only, so that no
+        # consumer can change the next frame's): nothing occluded, no shift, no restart.
+        self._none = _read_only(np.zeros(n, dtype=bool))
+        self._no_shift = _read_only(np.full(n, np.nan))
+        self._masks: dict[tuple[bool, ...], BoolArray] = {}
+        self._unseen_rows = [[math.nan] * 3 for _ in range(n)]
 
     def drop(self, rows: BoolArray) -> None:
         """Forget ``rows`` (their filters were reset)."""
@@ -176,35 +183,47 @@ class ArrayJudge:
         """Run the occlusion tests, fit the pose and reconstruct, for one frame."""
         settings = self.settings
         g = settings.geometry_mm
-        z_mm, result, status, live = frame.z_mm, frame.result, frame.status, frame.live
-        seen = np.isfinite(z_mm).all(axis=1) & live
-        self._push_detection(z_mm, result, seen)
+        z_mm, result, status = frame.z_mm, frame.result, frame.status
+        # The masks as plain bools: N = 4 rows cost less than the numpy calls would.
+        z_rows: list[list[float]] = z_mm.tolist()
+        live_rows: list[bool] = frame.live.tolist()
+        seen = [
+            live and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+            for (x, y, z), live in zip(z_rows, live_rows, strict=True)
+        ]
+        self._push_detection(z_mm, z_rows, result, all(seen))
         geo_levels = self._deletion_levels()
         newly_latched = False
-        if not self._latch.latched.any():
+        latched: list[bool] = self._latch.latched.tolist()
+        if not any(latched):
             candidate, level, by_geometry = self._candidate(frame, geo_levels)
-            self._latch.update_raise(candidate, level, by_geometry)
-            if self._latch.latched.any():
+            if self._latch.update_raise(candidate, level, by_geometry):
                 self._clear.clear(np.ones(self.n, dtype=bool))
                 self._raised_by_geometry = by_geometry
                 newly_latched = True
-        latched = self._latch.latched.copy()
-        any_latched = bool(latched.any())
-        trusted = live & ~latched & (frame.age > settings.clear_window)
-        trusted &= frame.unseen <= COAST_TRUST_FRAMES
+                latched = self._latch.latched.tolist()
+        any_latched = any(latched)
+        trusted_rows = tuple(
+            live and not hit and age > settings.clear_window and unseen <= COAST_TRUST_FRAMES
+            for live, hit, age, unseen in zip(
+                live_rows, latched, frame.age.tolist(), frame.unseen.tolist(), strict=True
+            )
+        )  # fmt: skip
+        trusted = self._mask(trusted_rows)
         fit = self._fitter.fit(result.position_mm, trusted)
-        anchored, covered = self._covered(frame, fit, trusted, latched, newly_latched)
-        untrusted = ~trusted | ~seen
-        shift = np.full(self.n, np.nan)
-        restart = np.zeros(self.n, dtype=bool)
+        latched_rows = [row for row, hit in enumerate(latched) if hit]
+        anchored, covered = self._covered(frame, fit, trusted, latched_rows, newly_latched)
+        occluded, occlusion_shift, restart = self._none, self._no_shift, self._none
         if fit is not None and any_latched:
-            row = int(np.flatnonzero(latched)[0])
+            shift = np.full(self.n, np.nan)
+            restart = np.zeros(self.n, dtype=bool)
+            row = latched_rows[0]
             # A shift the deletion test raised is cleared by the same test (it needs no
             # extrapolation from the others, which is poor for a fiducial far from a thin
             # triangle of them); one only the step test saw is cleared by its residual
             # against the others' pose.
             use_geometry = self._raised_by_geometry and geo_levels is not None
-            own_level = float(geo_levels[row]) if use_geometry and geo_levels is not None else None
+            own_level = geo_levels[row] if use_geometry and geo_levels is not None else None
             shift[row] = self._update_clear(
                 g, z_mm, fit, row, seen[row], own_level, anchored.get(row)
             )
@@ -218,15 +237,23 @@ class ArrayJudge:
                 # Uncovered: its filters spent the cover following the shifted point and
                 # would take seconds to forget it; restart them from the next measurement.
                 restart[row] = True
+            occlusion_shift = shift
+        if any_latched:  # only then can the clearing test have changed the latch
+            occluded = self._latch.latched.copy()
+            occlusion_shift = np.where(occluded, occlusion_shift, np.nan)
 
         position, velocity, std = result.position_mm, result.velocity_mm_s, result.std_mm
         pose = None
         if fit is not None:
             pose = PoseEstimate(fit.rotation, fit.translation_mm, fit.fre_mm, trusted)
-            # A trusted fiducial gated for a spike keeps its prediction (status rejected).
-            spiked = (status == REJECTED) & trusted
-            rebuild = untrusted & ~spiked
-            if rebuild.any():
+            # Rebuilt: the untrusted or unseen, except a trusted fiducial gated for a
+            # spike, which keeps its prediction (status rejected).
+            rebuild_rows = [
+                not (used and looked) and not (code == REJECTED and used)
+                for used, looked, code in zip(trusted_rows, seen, status.tolist(), strict=True)
+            ]
+            if any(rebuild_rows):
+                rebuild = np.array(rebuild_rows)
                 position, velocity, std = position.copy(), velocity.copy(), std.copy()
                 placed = map_geometry(fit, g)
                 for row, estimate in covered.items():
@@ -238,10 +265,6 @@ class ArrayJudge:
                 std[rebuild] = np.hypot(result.std_mm[trusted].max(axis=0), fit.fre_mm)
                 status = status.copy()
                 status[rebuild] = RECONSTRUCTED
-        occluded, occlusion_shift = latched, shift  # all False, all NaN
-        if any_latched:  # only then can the clearing test have changed the latch
-            occluded = self._latch.latched.copy()
-            occlusion_shift = np.where(occluded, shift, np.nan)
         return Judgement(
             position_mm=position,
             velocity_mm_s=velocity,
@@ -254,12 +277,20 @@ class ArrayJudge:
             restart=restart,
         )
 
+    def _mask(self, rows: tuple[bool, ...]) -> BoolArray:
+        """``rows`` as a read-only boolean array, one per pattern (a few, frame after
+        frame): it is published as the pose's ``used``, so it must not change."""
+        mask = self._masks.get(rows)
+        if mask is None:
+            mask = self._masks[rows] = _read_only(np.array(rows, dtype=bool))
+        return mask
+
     def _covered(
         self,
         frame: FrameInputs,
         fit: RigidFit | None,
         trusted: BoolArray,
-        latched: BoolArray,
+        latched_rows: list[int],
         newly_latched: bool,
     ) -> tuple[dict[int, FloatArray], dict[int, FloatArray]]:
         """Estimates of covered (or just uncovered) fiducials better than the pose's.
@@ -283,7 +314,6 @@ class ArrayJudge:
             for row in anchor.anchors:
                 self._clear.clear(np.arange(self.n) == row)
             anchor.stop_all()
-        latched_rows: list[int] = np.flatnonzero(latched).tolist()
         for row in [row for row in steps if row not in latched_rows]:
             del steps[row]
             self._drifting.pop(row, None)
@@ -454,16 +484,22 @@ class ArrayJudge:
             self._latch.update_clear(row, level)
         return float(np.linalg.norm(mean))
 
-    def _push_detection(self, z_mm: FloatArray, result: StepResult, seen: BoolArray) -> None:
-        """Feed this frame's raw-fit residuals and measurements into the test windows."""
+    def _push_detection(
+        self, z_mm: FloatArray, z_rows: list[list[float]], result: StepResult, all_seen: bool
+    ) -> None:
+        """Feed this frame's raw-fit residuals and measurements (``z_mm``, also as
+        ``z_rows``) into the test windows."""
         residual: FloatArray | None = None
-        if self._deletion is not None and seen.all():
-            fit = self._fitter.fit(z_mm, self._all_rows)
+        if self._deletion is not None and all_seen:
+            fit = self._fitter.fit(z_mm, self._all_rows, z_rows)
             if fit is not None:
                 # Whitened per tracker axis, then into the array frame (row vectors: r·R).
                 residual = (fit.residual_mm / self._sigma) @ fit.rotation
-        self._detect.push(np.full((self.n, 3), np.nan) if residual is None else residual)
-        self._steps.push(z_mm, result.position_mm, result.velocity_mm_s, result.std_mm)
+        if residual is None:
+            self._detect.push_rows(self._unseen_rows)
+        else:
+            self._detect.push(residual)
+        self._steps.push(z_mm, result.position_mm, result.velocity_mm_s, result.std_mm, z_rows)
 
     def _jumps(self, dt_s: float) -> list[float]:
         """The step test's statistic per fiducial, 0 where it has none (or it is infinite)."""
@@ -472,17 +508,17 @@ class ArrayJudge:
             value if math.isfinite(value) else 0.0 for value in self._steps.statistic_rows(dt_s)
         ]
 
-    def _deletion_levels(self) -> FloatArray | None:
+    def _deletion_levels(self) -> list[float] | None:
         """The deletion statistic of every fiducial over the window (χ², 3 dof), or None."""
-        count = self._detect.count
-        if self._deletion is None or count.min() < self._detect.window // 2:
+        count = self._detect.count_rows
+        if self._deletion is None or min(count) < self._detect.window // 2:
             return None
         d, _ = self._deletion.statistics(self._detect.mean())
-        levels: FloatArray = d * count  # whitened window means have variance 1/count
-        return levels
+        # Whitened window means have variance 1/count.
+        return [value * frames for value, frames in zip(d.tolist(), count, strict=True)]
 
     def _candidate(
-        self, frame: FrameInputs, geo_levels: FloatArray | None
+        self, frame: FrameInputs, geo_levels: list[float] | None
     ) -> tuple[int | None, float, bool]:
         """The fiducial that best explains the windowed residuals, its statistic, and
         whether geometry (rather than the step test alone) named it.
@@ -504,7 +540,7 @@ class ArrayJudge:
         # Plain floats from here: ``max`` and ``index`` give numpy's first-maximum argmax,
         # and the levels are finite (window means over at least half a window).
         if geo_levels is not None:
-            levels: list[float] = geo_levels.tolist()
+            levels = geo_levels
             best = _first_max(levels)
             floor = self.settings.tie_ratio * levels[best]
             ties = [row for row, level in enumerate(levels) if level >= floor]
@@ -532,8 +568,7 @@ class ArrayJudge:
                 # same fiducial is over the raise level too (then the shorter confirmation
                 # and the geometric clearing test apply).
                 backed = (
-                    geo_levels is not None
-                    and float(geo_levels[loudest]) > self.settings.latch.on_level
+                    geo_levels is not None and geo_levels[loudest] > self.settings.latch.on_level
                 )
                 best, best_level, by_geometry = loudest, jump[loudest], backed
         return best, best_level, by_geometry
@@ -547,6 +582,12 @@ class ArrayJudge:
                 self._alarm = over
                 self._fre_run = 0
         return self._alarm
+
+
+def _read_only(array: ArrayT) -> ArrayT:
+    """``array``, made read-only."""
+    array.flags.writeable = False
+    return array
 
 
 def _first_max(values: list[float]) -> int:

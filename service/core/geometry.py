@@ -392,8 +392,11 @@ class RigidFitter:
         self.geometry_mm = geometry_mm
         self._cache: dict[bytes, _Subset | None] = {}
 
-    def fit(self, points_mm: FloatArray, mask: BoolArray) -> RigidFit | None:
-        """The fit over rows ``mask`` of ``points_mm`` (N, 3), or None if undetermined."""
+    def fit(
+        self, points_mm: FloatArray, mask: BoolArray, rows: list[list[float]] | None = None
+    ) -> RigidFit | None:
+        """The fit over rows ``mask`` of ``points_mm`` (N, 3), or None if undetermined;
+        ``rows`` is ``points_mm.tolist()`` if the caller has it already."""
         key = mask.tobytes()
         if key not in self._cache:
             self._cache[key] = _Subset.of(self.geometry_mm, mask)
@@ -402,7 +405,8 @@ class RigidFitter:
             return None
         if subset.small is not None:
             # One conversion of the whole array beats selecting rows in numpy first.
-            rows = points_mm.tolist()
+            if rows is None:
+                rows = points_mm.tolist()
             fit = _fit_small(
                 subset.small, rows if subset.rows is None else [rows[i] for i in subset.rows]
             )

@@ -237,9 +237,11 @@ class StepTest:
         position_mm: FloatArray,
         velocity_mm_s: FloatArray,
         std_mm: FloatArray,
+        z_rows: list[list[float]] | None = None,
     ) -> None:
-        """This frame's measurement (N, 3; NaN rows unseen) and the filter's output."""
-        self._z.push(z_mm)
+        """This frame's measurement (N, 3; NaN rows unseen) and the filter's output;
+        ``z_rows`` is ``z_mm.tolist()`` if the caller has it already."""
+        self._z.push_rows(z_mm.tolist() if z_rows is None else z_rows)
         self._k += 1
         self._past[self._k % (self.window + 1)] = [
             position_mm.tolist(),
@@ -371,23 +373,32 @@ class OcclusionLatch:
         self.latched = np.zeros(n, dtype=bool)
         self._above = np.zeros(n, dtype=np.int64)
         self._below = np.zeros(n, dtype=np.int64)
+        # Whether some ``_above`` may be non-zero (False: all are).
+        self._counting = False
 
-    def update_raise(self, candidate: int | None, level: float, by_geometry: bool = True) -> None:
+    def update_raise(self, candidate: int | None, level: float, by_geometry: bool = True) -> bool:
         """Feed this frame's strongest candidate (row or None), its statistic, and
-        whether geometry (rather than the step test alone) named it."""
+        whether geometry (rather than the step test alone) named it; True if it latched
+        a fiducial now."""
         s = self.settings
         if candidate is None or not level > s.on_level:
-            self._above[:] = 0  # the common case, kept cheap
-            return
+            # The common case, kept cheap: the counts are mostly zero already.
+            if self._counting:
+                self._above[:] = 0
+                self._counting = False
+            return False
         hit = np.zeros_like(self.latched)
         hit[candidate] = True
         self._above = np.where(hit, self._above + 1, 0)
+        self._counting = True
         if not self.latched.any():
             confirm = s.confirm_frames if by_geometry else s.step_confirm_frames
             ready = np.flatnonzero(self._above >= confirm)
             if ready.size:
                 self.latched[ready[0]] = True
                 self._below[:] = 0
+                return True
+        return False
 
     def update_clear(self, row: int, level: float) -> None:
         """Feed the latched row's own statistic; it clears after enough quiet frames."""
