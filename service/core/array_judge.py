@@ -513,9 +513,9 @@ class ArrayJudge:
         count = self._detect.count_rows
         if self._deletion is None or min(count) < self._detect.window // 2:
             return None
-        d, _ = self._deletion.statistics(self._detect.mean())
+        d = self._deletion.statistic_rows(self._detect.mean_rows())
         # Whitened window means have variance 1/count.
-        return [value * frames for value, frames in zip(d.tolist(), count, strict=True)]
+        return [value * frames for value, frames in zip(d, count, strict=True)]
 
     def _candidate(
         self, frame: FrameInputs, geo_levels: list[float] | None

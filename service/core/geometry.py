@@ -538,3 +538,15 @@ class DeletionTest(NamedTuple):
         shift = (self.inv_blocks @ residual_array_mm[:, :, None])[:, :, 0]
         d = (residual_array_mm * shift).sum(axis=1)
         return d, shift
+
+    def statistic_rows(self, residual_rows: list[tuple[float, float, float]]) -> list[float]:
+        """``statistics``' ``dⱼ`` for residuals given as M rows of three floats.
+
+        The products and their sum in plain floats, in numpy's order (the shift's small
+        matrix products stay numpy's, whose rounding plain floats may not reproduce).
+        """
+        residual = np.array(residual_rows)
+        shift = (self.inv_blocks @ residual[:, :, None])[:, :, 0].tolist()
+        return [
+            x * a + y * b + z * c for (x, y, z), (a, b, c) in zip(residual_rows, shift, strict=True)
+        ]

@@ -311,24 +311,6 @@ class StepTest:
         m = ok.count(True)
         if m < 3:
             return [math.nan] * len(d)
-        usable = [i for i, good in enumerate(ok) if good]
-        common = []
-        factor = _median_variance_factor(m)
-        for axis in range(3):
-            ranked = sorted(d[i][axis] for i in usable)
-            median = ranked[m // 2] if m % 2 else 0.5 * (ranked[m // 2 - 1] + ranked[m // 2])
-            # The median's own noise, from the usable rows' mean variance.
-            total = 0.0
-            for i in usable:
-                total += var[i][axis]
-            noise = math.sqrt(factor * (total / m))
-            # The median shrunk towards zero by COMMON_SHRINK times that noise.
-            common.append(math.copysign(max(abs(median) - COMMON_SHRINK * noise, 0.0), median))
-        cx, cy, cz = common
-        stat = [
-            (x - cx) * (x - cx) / vx + (y - cy) * (y - cy) / vy + (z - cz) * (z - cz) / vz
-            for (x, y, z), (vx, vy, vz) in zip(d, var, strict=True)
-        ]
         # The premise of the test is a still array: one fiducial moved against its own
         # past, the others did not. A second fiducial that moved against its own past
         # (before any common part is removed) means the array itself is moving, as at
@@ -340,7 +322,25 @@ class StepTest:
         ]
         if _second_largest(raw) > MOVED_LEVEL:
             return [math.nan] * len(d)
-        return stat
+        common = []
+        factor = _median_variance_factor(m)
+        usable = [(row, v) for row, v, good in zip(d, var, ok, strict=True) if good]
+        for axis in range(3):
+            ranked = sorted([row[axis] for row, _ in usable])
+            median = ranked[m // 2] if m % 2 else 0.5 * (ranked[m // 2 - 1] + ranked[m // 2])
+            # The median's own noise, from the usable rows' mean variance (summed in
+            # order: ``sum`` may compensate its rounding, numpy's does not).
+            total = 0.0
+            for _, v in usable:
+                total += v[axis]
+            noise = math.sqrt(factor * (total / m))
+            # The median shrunk towards zero by COMMON_SHRINK times that noise.
+            common.append(math.copysign(max(abs(median) - COMMON_SHRINK * noise, 0.0), median))
+        cx, cy, cz = common
+        return [
+            (x - cx) * (x - cx) / vx + (y - cy) * (y - cy) / vy + (z - cz) * (z - cz) / vz
+            for (x, y, z), (vx, vy, vz) in zip(d, var, strict=True)
+        ]
 
 
 def _second_largest(values: list[float]) -> float:
