@@ -117,6 +117,7 @@ def test_deletion_test_names_an_in_plane_shift_and_ties_along_the_normal() -> No
         assert fit is not None
         residual = (points - map_geometry(fit, GEOMETRY)) @ fit.rotation
         d, shift = test.statistics(residual)
+        assert d.tolist() == test.statistic_rows([(x, y, z) for x, y, z in residual.tolist()])
         assert int(np.argmax(d)) == row
         np.testing.assert_allclose(shift[row], [0.3, 0.2, 0.0], atol=2e-3)
     points = GEOMETRY.copy()

@@ -42,8 +42,21 @@ def test_window_mean_skips_missing_rows_and_forgets_old_frames() -> None:
         w.push(frame)
     np.testing.assert_allclose(w.mean()[0], [3.0] * 3)  # frames 2, 3, 4
     assert w.count.tolist() == [3.0, 2.0]
+    assert w.mean().tolist() == [list(row) for row in w.mean_rows()]
+    assert w.count_rows == [3.0, 2.0]
     w.clear(np.array([True, False]))
     assert np.isnan(w.mean()[0]).all()
+
+
+def test_window_mean_of_an_emptied_row_divides_by_zero_as_numpy_does() -> None:
+    # Frames that leave the window are subtracted from the running sum, which can leave
+    # a rounding residue: its mean over no frame is ±inf, as numpy's division gives.
+    w = WindowMean(1, 2)
+    for row in ([0.1, 0.0, -0.1], [0.2, 0.0, -0.2], [np.nan] * 3, [np.nan] * 3):
+        w.push(np.array([row]))
+    x, y, z = w.mean()[0]
+    assert w.count_rows == [0.0]
+    assert np.isnan(y) and np.isinf(x) and np.isinf(z) and x == -z
 
 
 R_PAPER = np.array([0.0225, 0.0225, 0.0441])  # the paper's noise, mm² per axis
@@ -66,6 +79,7 @@ def _still_stream(
             z[1] += step_mm
         test.push(z, zero, zero, zero + 1e-6)
         out[k] = test.statistic(0.005)
+        assert np.array_equal(out[k], test.statistic_rows(0.005), equal_nan=True)
     return out
 
 
@@ -152,10 +166,11 @@ def test_latch_raises_after_confirm_frames_and_clears_after_quiet_frames() -> No
         4, LatchSettings(on_level=30, off_level=10, confirm_frames=3, clear_frames=2)
     )
     for _ in range(2):
-        latch.update_raise(1, 50.0)
+        assert not latch.update_raise(1, 50.0)
     assert not latch.latched.any()
-    latch.update_raise(1, 50.0)
+    assert latch.update_raise(1, 50.0)  # True: latched on this frame
     assert latch.latched.tolist() == [False, True, False, False]
+    assert not latch.update_raise(1, 50.0)  # already latched
     latch.update_clear(1, 5.0)
     latch.update_clear(1, 20.0)  # not quiet: the count starts again
     latch.update_clear(1, 5.0)
