@@ -148,7 +148,9 @@ class WindowMean:
     def mean_rows(self) -> list[Vector3]:
         """``mean`` as N rows of three floats."""
         return [
-            (_divide(x, count), _divide(y, count), _divide(z, count))
+            (x / count, y / count, z / count)
+            if count
+            else (_divide_by_zero(x), _divide_by_zero(y), _divide_by_zero(z))
             for (x, y, z), count in zip(self._sum, self._count, strict=True)
         ]
 
@@ -159,10 +161,8 @@ Vector3 = tuple[float, float, float]
 _ZERO3: Vector3 = (0.0, 0.0, 0.0)
 
 
-def _divide(total: float, count: float) -> float:
-    """``total / count`` as numpy divides floats: NaN or ±inf (not an error) for 0."""
-    if count:
-        return total / count
+def _divide_by_zero(total: float) -> float:
+    """``total / 0`` as numpy divides floats: NaN or ±inf, not an error."""
     if total == 0.0 or math.isnan(total):
         return math.nan
     return math.copysign(math.inf, total)
