@@ -21,7 +21,6 @@ Row-vector layout of one fiducial in the bank's buffer, 18 columns: the state
 
 from __future__ import annotations
 
-import threading
 from typing import NamedTuple
 
 import numpy as np
@@ -48,11 +47,28 @@ _MAX_PATHS = 8
 #: jerk model of one configuration keep ~4200; beyond it, banks build their steps.
 MAX_KEPT_STEPS = 16_000
 
-#: Guards the registry of start paths and the count of the steps they keep. Taken only
-#: when a step is built or a path looked up (a group starts), never on a replayed step.
-_registry_lock = threading.Lock()
-#: Steps kept by the paths in the registry (a dropped path is closed and keeps no more).
-_kept_steps = 0
+
+class _KeptSteps:
+    """How many steps the paths in the registry keep, against ``MAX_KEPT_STEPS``.
+
+    Counted without a lock (the core takes none): under threads two banks may both
+    take the last place, so it bounds memory rather than counting it exactly. A path
+    dropped from the registry is closed and keeps no more steps, and its steps are
+    given back.
+    """
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def take(self) -> bool:
+        """Count one more kept step; False if the budget is spent."""
+        if self.count >= MAX_KEPT_STEPS:
+            return False
+        self.count += 1
+        return True
+
+
+_kept_steps = _KeptSteps()
 
 # Where the per-axis parts sit in the fused matrix, as flat indices: the state block of
 # axis ``i`` is rows and columns 3i..3i+2, its measurement row is 9 + i.
@@ -185,11 +201,11 @@ class StartPath:
     there, kept, and handed to the others as it is (laying a gain out as a matrix costs
     as much as the rest of a bank's step, so the matrix is what is kept, ~3 KB a step,
     within ``MAX_KEPT_STEPS`` for all paths). ``frozen`` is the step every bank keeps
-    once the path has converged. Safe to share between threads: a replayed step is a
-    dictionary lookup, and a new one is stored under the registry's lock (two banks
-    racing to build step ``j`` both get the one stored first; the two are equal). A
-    path dropped from the registry is closed: banks that hold it replay what it has
-    and build the rest themselves.
+    once the path has converged. Safe to share between threads without a lock: steps
+    are only ever added, with ``dict.setdefault`` (atomic), so two banks racing to
+    build step ``j`` both get the one stored first, and the two are equal. A path
+    dropped from the registry is closed: banks that hold it replay what it has and
+    build the rest themselves.
     """
 
     def __init__(self, r_mm2: FloatArray, blocks: Blocks, dt_s: float) -> None:
@@ -206,13 +222,8 @@ class StartPath:
         if found is not None:
             return found
         fused = FusedStep.out_of(p, self._r_mm2, self._blocks)
-        if j < MAX_PATH_STEPS:
-            global _kept_steps
-            with _registry_lock:
-                if not self.closed and _kept_steps < MAX_KEPT_STEPS and j not in self._steps:
-                    self._steps[j] = fused
-                    _kept_steps += 1
-                fused = self._steps.get(j, fused)
+        if j < MAX_PATH_STEPS and not self.closed and _kept_steps.take():
+            fused = self._steps.setdefault(j, fused)
         return fused
 
     def __len__(self) -> int:
@@ -249,37 +260,37 @@ def start_path(
     """
     key = (noise, tuple(r_mm2.tolist()), tuple(p0_diag.tolist()))
     try:
-        hash(key)
+        paths = _paths.get(key)
     except TypeError:
         return None
-    with _registry_lock:
-        paths = _paths.get(key)
-        if paths is None:
-            if len(_paths) >= _MAX_PATHS:
-                _drop(list(_paths))  # banks that hold a path keep it; new ones start afresh
-            paths = _paths.setdefault(key, {})
-        path = paths.get(dt_s)
-        if path is None and near_rtol > 0.0:
-            near = [p for dt, p in paths.items() if abs(dt - dt_s) <= near_rtol * dt_s]
-            path = near[0] if near else None
-        if path is None:
-            if len(paths) >= _MAX_PATHS:
-                _drop([key])
-                paths = _paths.setdefault(key, {})
-            path = paths.setdefault(dt_s, StartPath(r_mm2, blocks, dt_s))
-        return path
+    # Threads may add paths meanwhile: each look over a dictionary is over a copy
+    # (``list`` of a dictionary is made in one step), never over the live one.
+    if paths is None:
+        if len(_paths) >= _MAX_PATHS:
+            forget_paths()  # banks that hold a path keep it; new ones start afresh
+        paths = _paths.setdefault(key, {})
+    path = paths.get(dt_s)
+    if path is None and near_rtol > 0.0:
+        near = [p for dt, p in list(paths.items()) if abs(dt - dt_s) <= near_rtol * dt_s]
+        path = near[0] if near else None
+    if path is None:
+        if len(paths) >= _MAX_PATHS:
+            _close(list(paths.values()))
+            paths.clear()
+        path = paths.setdefault(dt_s, StartPath(r_mm2, blocks, dt_s))
+    return path
 
 
-def _drop(keys: list[tuple[object, ...]]) -> None:
-    """Drop the paths of the configurations ``keys`` and close them (under the lock)."""
-    global _kept_steps
-    for key in keys:
-        for path in _paths.pop(key, {}).values():
-            path.closed = True
-            _kept_steps -= len(path)
+def _close(dropped: list[StartPath]) -> None:
+    """Close paths dropped from the registry and give their steps back to the budget."""
+    for path in dropped:
+        path.closed = True
+        _kept_steps.count -= len(path)
 
 
 def forget_paths() -> None:
     """Drop every memoised start path (benchmarks time a first stream with it)."""
-    with _registry_lock:
-        _drop(list(_paths))
+    configurations = list(_paths.values())
+    _paths.clear()
+    for paths in configurations:
+        _close(list(paths.values()))
