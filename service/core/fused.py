@@ -12,8 +12,8 @@ same for every bank with that configuration: every array that enters the camera'
 whole, every stream that restarts, and the still model of the motion-adaptive filter
 each time it is restarted. ``start_path`` memoises it (``StartPath``): the first bank
 to reach step ``j`` builds it, later ones replay it (within ``MAX_KEPT_STEPS``), bit for
-bit the same numbers. With
-the paper's ``Q`` that path is ~4000 steps (20 s at 200 fps) before the gain freezes.
+bit the same numbers. With the paper's ``Q`` that path is ~4000 steps (20 s at 200 fps)
+before the gain freezes.
 
 Row-vector layout of one fiducial in the bank's buffer, 18 columns: the state
 ``[p, v, a]`` of x, y, z (9), this frame's ``z`` (3), ``y`` (3), ``S⁻¹ y`` (3).

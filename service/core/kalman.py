@@ -241,22 +241,30 @@ class FilterBank:
         gain the step, which is the same for every bank that reaches it.) None when the
         frame needs another step.
         """
-        if self._steady is None and not self._one_group_ready():
-            return None  # cheaper than the sum below, for a bank of several groups
+        # The group test first: cheaper than the sum, for a bank of several groups.
         # Any non-finite coordinate (not seen) makes the sum non-finite. (Checked
         # before the product: inf × 0 in it would be NaN.)
-        if not math.isfinite(z_mm.sum()):
+        if not self._single_product() or not math.isfinite(z_mm.sum()):
             return None
-        return self.propose_finite(z_mm, dt_s)
+        return self._proposal(z_mm, dt_s)
 
     def propose_finite(self, z_mm: FloatArray, dt_s: float) -> Proposal | None:
         """``propose`` for ``z_mm`` that the caller knows is finite throughout (several
         banks on one frame check it once)."""
+        return self._proposal(z_mm, dt_s) if self._single_product() else None
+
+    def _single_product(self) -> bool:
+        """Whether this frame's step can be one product: the gain is frozen, or every
+        filter is in one covariance group that has joined its path (or has none)."""
+        return self._steady is not None or (
+            self._all_live and len(self._sources) == 1 and not self._sources[0].pending
+        )
+
+    def _proposal(self, z_mm: FloatArray, dt_s: float) -> Proposal | None:
+        """``propose`` once ``_single_product`` holds and ``z_mm`` is finite."""
         if z_mm.shape != self._z_shape:
             raise ValueError(f"z_mm must have shape ({self.n}, 3), got {z_mm.shape}")
         frozen = self._steady
-        if frozen is None and not self._one_group_ready():
-            return None
         if dt_s == self._dt_cached:
             w = self._w
         elif self.is_jitter(dt_s):
@@ -268,10 +276,6 @@ class FilterBank:
         fused = frozen if frozen is not None else self._next_step(0)
         std_rows, s_rows = fused.rows(self.n)
         return self._product(w, z_mm, fused, std_rows, s_rows, frozen is not None)
-
-    def _one_group_ready(self) -> bool:
-        """Every filter in one covariance group that has joined its path (or has none)."""
-        return self._all_live and len(self._sources) == 1 and not self._sources[0].pending
 
     def take(self, proposal: Proposal) -> StepResult:
         """Take the step ``propose`` computed on this frame, and return its result."""
