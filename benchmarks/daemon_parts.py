@@ -25,9 +25,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from latency import Target, drive, free_port  # benchmarks/, beside this script
+from latency import Target, drive, free_port, zenoh_yaml  # benchmarks/, beside this script
 
-ZENOH_YAML = "zenoh:\n  multicast_scouting: false\n  low_latency: false\n"
 MARK = "PARTS "
 
 _times: dict[str, list[int]] = {}
@@ -138,7 +137,7 @@ def main() -> int:
     me = [sys.executable, str(Path(__file__).resolve()), "--skip", str(skip)]
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "bench.yaml"
-        config.write_text(ZENOH_YAML)
+        config.write_text(zenoh_yaml())
         service_ep, relay_ep = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
         service_argv = [*me, "--child", "service", "--config", str(config),
                         "--listen", service_ep, "--metrics-port", str(free_port())]  # fmt: skip

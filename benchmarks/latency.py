@@ -68,6 +68,11 @@ def noisy_frames(seed: int = 0) -> list[list[RawFiducial]]:
     ]
 
 
+def zenoh_yaml(low_latency: bool = False) -> str:
+    """The ``zenoh`` section every benchmarked service gets: no scouting, on loopback."""
+    return f"zenoh:\n  multicast_scouting: false\n  low_latency: {str(low_latency).lower()}\n"
+
+
 def geometry_yaml() -> str:
     """The ``arrays`` section giving every benchmark array its (centred) geometry."""
     centred = FIDUCIALS_MM - FIDUCIALS_MM.mean(axis=0)
@@ -229,11 +234,11 @@ def main() -> int:
         args.duration, args.repeats = 1.0, 1
     low = args.low_latency
 
-    zenoh_yaml = f"zenoh:\n  multicast_scouting: false\n  low_latency: {str(low).lower()}\n"
+    zenoh = zenoh_yaml(low)
     config = Path(tempfile.mkstemp(suffix=".yaml")[1])
-    config.write_text(zenoh_yaml)
+    config.write_text(zenoh)
     geometry_config = Path(tempfile.mkstemp(suffix=".yaml")[1])
-    geometry_config.write_text(zenoh_yaml + geometry_yaml())
+    geometry_config.write_text(zenoh + geometry_yaml())
     services = {}
     for name, path in (("service", config), ("service+geometry", geometry_config)):
         endpoint, metrics_port = f"tcp/127.0.0.1:{free_port()}", free_port()

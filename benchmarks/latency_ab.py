@@ -21,9 +21,14 @@ import tarfile
 import tempfile
 from pathlib import Path
 
-from latency import HERE, Run, Target, drive, free_port  # benchmarks/, beside this script
-
-ZENOH_YAML = "zenoh:\n  multicast_scouting: false\n  low_latency: false\n"
+from latency import (  # benchmarks/, beside this script
+    HERE,
+    Run,
+    Target,
+    drive,
+    free_port,
+    zenoh_yaml,
+)
 
 
 def service(name: str, config: Path, pythonpath: Path | None) -> Target:
@@ -65,7 +70,7 @@ def main() -> int:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "bench.yaml"
-        config.write_text(ZENOH_YAML)
+        config.write_text(zenoh_yaml())
         old = unpack(args.rev, Path(tmp))
         relay_ep = f"tcp/127.0.0.1:{free_port()}"
         relay_argv = [sys.executable, str(HERE / "relay.py"), "--listen", relay_ep]
