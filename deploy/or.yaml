@@ -94,8 +94,8 @@ alerts:
   # Absent for more than this many frames: `lost`; its filter is dropped and restarts
   # when the fiducial returns. Default 40 (0.2 s at 200 fps).
   lost_after_frames: 40
-  # Seconds without any frame of an array before `stale` (checked by a timer).
-  # Default 0.1.
+  # Seconds without an accepted frame of an array before `stale` (checked by a timer,
+  # every fifth of this, at most 20 ms apart). At least 0.01. Default 0.1.
   stale_after_s: 0.1
 
 zenoh:

@@ -44,6 +44,10 @@ log = logging.getLogger("kf_service")
 
 #: More (tracker, array) streams than this is a misbehaving publisher, not a theatre.
 MAX_STREAMS = 4096
+#: With ``MAX_STREAMS`` streams tracked, a new one replaces the one silent longest, if
+#: it has been silent this long (s): a publisher that cycled through array names must
+#: not lock new arrays out until a restart.
+FORGET_AFTER_S = 60.0
 
 
 @dataclass
@@ -53,6 +57,9 @@ class _Stream:
     #: Its per-frame metrics, updated under ``lock``.
     counts: FrameCounts
     lock: threading.Lock = field(default_factory=threading.Lock)
+    #: Taken out of the table (``Service._forget_one_silent``): a frame that fetched
+    #: it just before starts a new stream instead.
+    dropped: bool = False
 
 
 class Service:
@@ -111,14 +118,16 @@ class Service:
             return
         try:
             stream = self._streams.get((tracker, array))
-            if stream is None:
-                self.metrics.count_unassigned()
-                self._first_frame(key, tracker, array, frame, arrival_ns)
-                return
-            with stream.lock:
-                stream.counts.received += 1
-                outcome = stream.pipeline.on_frame(frame, time.monotonic_ns())
-                self._emit(key, stream, frame, outcome, arrival_ns)
+            if stream is not None:
+                with stream.lock:
+                    if not stream.dropped:
+                        stream.counts.received += 1
+                        outcome = stream.pipeline.on_frame(frame, time.monotonic_ns())
+                        self._emit(key, stream, frame, outcome, arrival_ns)
+                        return
+            # A new stream (or one dropped from the table a moment ago)
+            self.metrics.count_unassigned()
+            self._first_frame(key, tracker, array, frame, arrival_ns)
         except Exception:  # a bug must not take the theatre's tracking down with it
             self.metrics.internal_errors.inc()
             if self._log.warning("internal", f"{key}: error while processing a frame"):
@@ -177,7 +186,9 @@ class Service:
         with self._streams_lock:
             stream = self._streams.get((tracker, array))
             if stream is None:
-                if len(self._streams) >= MAX_STREAMS or self._bus is None:
+                if self._bus is None or (
+                    len(self._streams) >= MAX_STREAMS and not self._forget_one_silent()
+                ):
                     self._reject(key, FrameRejectedError("invalid", "too many streams"))
                     return
                 config = self.config
@@ -204,17 +215,41 @@ class Service:
             self._emit(key, stream, frame, stream.pipeline.on_frame(frame, time.monotonic_ns()),
                        arrival_ns)  # fmt: skip
 
+    def _forget_one_silent(self) -> bool:
+        """Drop the stream silent longest if it has been silent ``FORGET_AFTER_S``,
+        clearing its active alerts; whether one was dropped. (Under ``_streams_lock``.)"""
+        now_ns = time.monotonic_ns()
+        key, stream = min(
+            self._streams.items(), key=lambda item: item[1].pipeline.last_arrival_ns or 0
+        )
+        silent_s = (now_ns - (stream.pipeline.last_arrival_ns or 0)) * 1e-9
+        if silent_s < FORGET_AFTER_S:
+            return False
+        with stream.lock:
+            del self._streams[key]
+            stream.dropped = True
+            self.metrics.retire_stream_counts(stream.counts)
+            alerts = stream.pipeline.forget(f"stream dropped after {silent_s:.0f} s of silence")
+            self._publish_alerts(stream.pipeline, alerts)
+        log.info("forgot %s/%s: silent for %.0f s, making room", *key, silent_s)
+        return True
+
     # -- the timer ---------------------------------------------------------------------------
 
     def tick(self) -> None:
-        """Raise ``stale`` where a stream went silent; refresh the gauges."""
+        """Raise ``stale`` where a stream went silent; refresh the gauges. Never raises."""
         tracked = 0
         for stream in list(self._streams.values()):
             with stream.lock:  # publish under the lock: a frame's clear must not overtake
-                alerts = stream.pipeline.on_tick(time.monotonic_ns())
-                tracked += stream.pipeline.live_filters
-                if alerts and self._accepting:
-                    self._publish_alerts(stream.pipeline, alerts)
+                try:
+                    alerts = stream.pipeline.on_tick(time.monotonic_ns())
+                    tracked += stream.pipeline.live_filters
+                    if alerts and self._accepting:
+                        self._publish_alerts(stream.pipeline, alerts)
+                except Exception:  # as on_raw: one stream's bug must not stop the timer
+                    self.metrics.internal_errors.inc()
+                    if self._log.warning("internal", "error in the stale timer"):
+                        log.exception("internal error in the stale timer")
         self.metrics.tracked_fiducials.set(tracked)
         self.metrics.arrays.set(len(self._streams))
 

@@ -8,6 +8,7 @@ exits with status 2. ``deploy/or.yaml`` documents every key with its unit and de
 from __future__ import annotations
 
 import hashlib
+import math
 import re
 from pathlib import Path
 from typing import Annotated, Literal
@@ -144,7 +145,8 @@ class AlertConfig(_Section):
 
     missing_after_frames: int = Field(2, ge=1)
     lost_after_frames: int = Field(40, ge=1)
-    stale_after_s: PositiveFloat = 0.1
+    #: At least 10 ms (two frames at 200 fps): the timer looks a fifth of it apart.
+    stale_after_s: float = Field(0.1, ge=0.01)
 
     @model_validator(mode="after")
     def _missing_before_lost(self) -> AlertConfig:
@@ -194,6 +196,32 @@ class MetricsConfig(_Section):
     bind: str = "0.0.0.0"
 
 
+#: Fiducials of one array closer than this (mm), or all within it of one line, are a
+#: typing error: real arrays space them by tens of mm.
+MIN_FIDUCIAL_SPACING_MM = 1.0
+
+
+def _largest_line_distance_mm(points: list[Vector3]) -> float:
+    """How far the point farthest from the line through the two farthest-apart points
+    lies from it, mm (0 when every point is on that line)."""
+    a, b = max(
+        ((p, q) for i, p in enumerate(points) for q in points[i + 1 :]),
+        key=lambda pair: math.dist(*pair),
+    )
+    axis = [bj - aj for aj, bj in zip(a, b, strict=True)]
+    length = math.hypot(*axis)
+    farthest = 0.0
+    for point in points:
+        d = [pj - aj for aj, pj in zip(a, point, strict=True)]
+        cross = (
+            d[1] * axis[2] - d[2] * axis[1],
+            d[2] * axis[0] - d[0] * axis[2],
+            d[0] * axis[1] - d[1] * axis[0],
+        )
+        farthest = max(farthest, math.hypot(*cross) / length)
+    return farthest
+
+
 class ArrayConfig(_Section):
     """A surgical array's geometry (used for pose, occlusion and reconstruction)."""
 
@@ -201,11 +229,25 @@ class ArrayConfig(_Section):
     fiducials: dict[int, Vector3]
     fre_max_mm: PositiveFloat = 0.5
 
+    @field_validator("name")
+    @classmethod
+    def _one_key_chunk(cls, value: str) -> str:
+        # It is matched against the {array} chunk of raw keys.
+        if not _KEY_CHUNK.match(value):
+            raise ValueError("must be one key chunk: letters, digits, '_', '-', '.'")
+        return value
+
     @field_validator("fiducials")
     @classmethod
-    def _at_least_three(cls, value: dict[int, Vector3]) -> dict[int, Vector3]:
+    def _rigid_fit_possible(cls, value: dict[int, Vector3]) -> dict[int, Vector3]:
         if len(value) < 3:
             raise ValueError("an array needs at least 3 fiducials for a rigid fit")
+        points = list(value.values())
+        closest = min(math.dist(a, b) for i, a in enumerate(points) for b in points[i + 1 :])
+        if closest < MIN_FIDUCIAL_SPACING_MM:
+            raise ValueError(f"two fiducials are {closest:.3g} mm apart: they must be distinct")
+        if _largest_line_distance_mm(points) < MIN_FIDUCIAL_SPACING_MM:
+            raise ValueError("the fiducials lie on one line: a rigid fit needs a plane")
         return value
 
 

@@ -378,7 +378,11 @@ class ArrayPipeline:
             alerts.append(self._edge(frame, "geometry", None, self._geometry, value, message))
         return alerts
 
-    def _clear_all(self, frame: RawFrame, message: str) -> list[Alert]:
+    def forget(self, message: str) -> list[Alert]:
+        """The clear edges of every active alert, for a stream the service drops."""
+        return self._clear_all(None, message)
+
+    def _clear_all(self, frame: RawFrame | None, message: str) -> list[Alert]:
         cleared = [
             self._edge(frame, alert.kind, alert.fiducial, False, None, message)
             for alert in list(self.active.values())

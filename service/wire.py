@@ -182,7 +182,10 @@ def parse_stream_key(prefix: str, stream: str, key: str) -> tuple[str, str]:
     """``(tracker, array)`` of ``{prefix}/{stream}/{tracker}/{array}``.
 
     Raises:
-        KeyExpressionError: the key has another depth or does not start with prefix/stream.
+        KeyExpressionError: the key has another depth, does not start with prefix/stream,
+            or a chunk is a wildcard (``*``, ``**``, ``$*``): a put on ``kf/raw/*/femur``
+            reaches the service's subscriber, and must not become a stream whose
+            output every ``femur`` subscriber would receive.
     """
     head = f"{prefix}/{stream}/"
     if not key.startswith(head):
@@ -190,4 +193,6 @@ def parse_stream_key(prefix: str, stream: str, key: str) -> tuple[str, str]:
     parts = key[len(head) :].split("/")
     if len(parts) != 2 or not all(parts):
         raise KeyExpressionError(f"key {key!r} must be {head}{{tracker}}/{{array}}")
+    if "*" in key or "$" in key:
+        raise KeyExpressionError(f"key {key!r} has a wildcard: name one tracker and one array")
     return parts[0], parts[1]

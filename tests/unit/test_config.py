@@ -25,6 +25,19 @@ from kf_service.config import ConfigError, load_config
             "arrays.0.fiducials.1.0: Input should be a finite number",
         ),
         ("arrays:\n  - name: a\n    fiducials: {1: [0, 0, 0], 2: [1, 0, 0]}\n", "at least 3"),
+        (
+            "arrays:\n  - name: a\n    fiducials: {1: [0, 0, 0], 2: [0, 0, 0.5], 3: [0, 50, 0]}\n",
+            "arrays.0.fiducials: Value error, two fiducials are 0.5 mm apart",
+        ),
+        (
+            "arrays:\n  - name: a\n    fiducials: {1: [0, 0, 0], 2: [0, 40, 0], 3: [0, 80.5, 0]}\n",
+            "arrays.0.fiducials: Value error, the fiducials lie on one line",
+        ),
+        (
+            "arrays:\n  - name: a/b\n    fiducials: {1: [0, 0, 0], 2: [50, 0, 0], 3: [0, 50, 0]}\n",
+            "arrays.0.name: Value error, must be one key chunk",
+        ),
+        ("alerts:\n  stale_after_s: 1.0e-9\n", "alerts.stale_after_s: Input should be greater"),
         ("- just\n- a list\n", "(top level): must be a mapping"),
     ],
 )

@@ -21,7 +21,14 @@ def test_stream_keys_round_trip() -> None:
     assert parse_stream_key("site/or3", "raw", "site/or3/raw/c/a") == ("c", "a")
 
 
-@pytest.mark.parametrize("key", ["kf/raw/cam0", "kf/raw/a/b/c", "kf/raw//b", "kf/filtered/a/b"])
+@pytest.mark.parametrize(
+    "key",
+    [
+        "kf/raw/cam0", "kf/raw/a/b/c", "kf/raw//b", "kf/filtered/a/b",
+        # wildcards reach a kf/raw/** subscriber, and would fan out to every array
+        "kf/raw/*/femur", "kf/raw/cam0/*", "kf/raw/**/femur", "kf/raw/cam0/fe$*",
+    ],
+)  # fmt: skip
 def test_keys_of_another_shape_are_refused(key: str) -> None:
     with pytest.raises(KeyExpressionError):
         parse_stream_key("kf", "raw", key)

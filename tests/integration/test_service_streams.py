@@ -1,0 +1,110 @@
+"""The stream table stays open to new arrays, and the stale timer survives a bug.
+
+In-process ``Service`` on a real Zenoh session on loopback (scouting off); raw frames
+go straight into its callback, and a second session watches what it publishes.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from prometheus_client import CollectorRegistry
+
+from kf_service import app
+from kf_service.app import Service
+from kf_service.config import load_config
+from kf_service.telemetry import Metrics
+from kf_service.transport import Bus, BusSettings
+from kf_service.wire import ALERT_DECODER, Alert, RawFiducial, RawFrame, encode, stream_key
+
+from ..conftest import free_port
+from .conftest import wait_until
+
+
+def _frame(seq: int) -> bytes:
+    fiducials = [RawFiducial(1, (1.0, 2.0, 3.0))]
+    return encode(RawFrame(seq=seq, t_ns=time.time_ns(), fiducials=fiducials))
+
+
+@pytest.fixture
+def service_on_bus(tmp_path: Path) -> Iterator[tuple[Service, Bus, Bus]]:
+    path = tmp_path / "kf.yaml"
+    path.write_text("alerts:\n  stale_after_s: 0.05\n")
+    registry = CollectorRegistry()
+    service = Service(load_config(path), "streams", Metrics(registry))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    bus = Bus(BusSettings(listen=(endpoint,), multicast_scouting=False))
+    service.attach(bus)
+    watcher = Bus(BusSettings(connect=(endpoint,), multicast_scouting=False))
+    yield service, bus, watcher
+    watcher.close()
+    service.stop_accepting()
+    bus.close()
+
+
+def test_a_full_table_makes_room_by_dropping_the_stream_silent_longest(
+    service_on_bus: tuple[Service, Bus, Bus], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    service, _bus, watcher = service_on_bus
+    monkeypatch.setattr(app, "MAX_STREAMS", 2)
+    monkeypatch.setattr(app, "FORGET_AFTER_S", 0.3)
+    alerts: list[Alert] = []
+    lock = threading.Lock()
+
+    def on_alert(_key: str, payload: bytes) -> None:
+        with lock:
+            alerts.append(ALERT_DECODER.decode(payload))
+
+    watcher.subscribe("kf/alerts/**", on_alert)
+    time.sleep(0.3)  # let the subscription reach the service's session
+
+    service.on_raw(stream_key("kf", "raw", "t", "old"), _frame(0))
+    service.on_raw(stream_key("kf", "raw", "t", "busy"), _frame(0))
+    time.sleep(0.1)
+    service.tick()  # "old" and "busy" are stale now
+    # A third array while both are recent: no room, refused.
+    service.on_raw(stream_key("kf", "raw", "t", "new"), _frame(0))
+    registry = service.metrics.registry
+
+    def rejected() -> float | None:
+        return registry.get_sample_value("kf_frames_rejected_total", {"reason": "invalid"})
+
+    assert rejected() == 1.0
+    time.sleep(0.35)
+    service.on_raw(stream_key("kf", "raw", "t", "busy"), _frame(1))  # "busy" speaks again
+    service.on_raw(stream_key("kf", "raw", "t", "new"), _frame(1))  # "old" makes room
+    assert set(service._streams) == {("t", "busy"), ("t", "new")}
+    assert rejected() == 1.0
+
+    def cleared_old() -> bool:
+        with lock:
+            return any(a.kind == "stale" and not a.active and a.message.startswith("stream dropped")
+                       for a in alerts)  # fmt: skip
+
+    assert wait_until(cleared_old, timeout_s=3.0), alerts
+    # What the dropped stream counted stays in the counters.
+    assert registry.get_sample_value("kf_frames_received_total") == 5.0
+    assert registry.get_sample_value("kf_frames_published_total") == 4.0
+
+
+def test_an_error_in_one_stream_does_not_stop_the_timer(
+    service_on_bus: tuple[Service, Bus, Bus], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    service, _bus, _watcher = service_on_bus
+    for name in ("a", "b"):
+        service.on_raw(stream_key("kf", "raw", "t", name), _frame(0))
+    broken = service._streams[("t", "a")].pipeline
+
+    def fails(_now_ns: int) -> list[Alert]:
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(broken, "on_tick", fails)
+    time.sleep(0.1)
+    service.tick()  # must not raise
+    assert service.metrics.registry.get_sample_value("kf_internal_errors_total") == 1.0
+    # The other stream was still checked: it is stale.
+    assert ("stale", None) in service._streams[("t", "b")].pipeline.active
