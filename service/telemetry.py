@@ -27,9 +27,10 @@ from prometheus_client.utils import floatToGoString
 REJECT_REASONS = ("malformed", "invalid", "duplicate", "out_of_order")
 ALERT_KINDS = ("missing", "lost", "stale", "occluded", "geometry")
 
-#: 10 µs to 50 ms, fine below 1 ms so that a p99 of a few hundred µs can be read.
+#: 10 µs to 50 ms, fine below 1 ms so that a p99 of a few hundred µs can be read
+#: (150 and 300 µs on either side of the 200 µs processing target).
 LATENCY_BUCKETS_S = (
-    10e-6, 20e-6, 50e-6, 100e-6, 200e-6, 500e-6,
+    10e-6, 20e-6, 50e-6, 100e-6, 150e-6, 200e-6, 300e-6, 500e-6,
     1e-3, 2e-3, 5e-3, 10e-3, 20e-3, 50e-3,
 )  # fmt: skip
 
@@ -56,6 +57,11 @@ class Buckets:
             self.counts[bisect.bisect_left(LATENCY_BUCKETS_S, seconds)] += 1
             self.sum += seconds
 
+    def add(self, other: Buckets) -> None:
+        """Add ``other``'s observations to these."""
+        self.counts = [a + b for a, b in zip(self.counts, other.counts, strict=True)]
+        self.sum += other.sum
+
 
 class FrameCounts:
     """The per-frame metrics of one stream; its owner updates them under one lock."""
@@ -74,7 +80,9 @@ class _FrameCollector:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._all: list[FrameCounts] = []
+        #: What the streams dropped so far had counted (counters never go down).
+        self._retired = FrameCounts()
+        self._all: list[FrameCounts] = [self._retired]
 
     def add(self) -> FrameCounts:
         """New counts, summed from now on."""
@@ -82,6 +90,17 @@ class _FrameCollector:
         with self._lock:
             self._all.append(counts)
         return counts
+
+    def retire(self, counts: FrameCounts) -> None:
+        """Fold the counts of a stream that is gone into one total (its owner no longer
+        updates them), so that a stream of new names cannot grow the list forever."""
+        with self._lock:
+            self._all.remove(counts)
+            retired = self._retired
+            retired.received += counts.received
+            retired.published += counts.published
+            retired.processing.add(counts.processing)
+            retired.latency.add(counts.latency)
 
     def describe(self) -> list[Metric]:
         """The families' names, so that the registry refuses a second of any of them."""
@@ -180,6 +199,10 @@ class Metrics:
     def stream_counts(self) -> FrameCounts:
         """The per-frame counts of a new stream (its owner's lock guards them)."""
         return self._frames.add()
+
+    def retire_stream_counts(self, counts: FrameCounts) -> None:
+        """A stream was dropped: keep what it counted, stop summing it separately."""
+        self._frames.retire(counts)
 
     def count_unassigned(self) -> None:
         """Count a received frame that belongs to no stream (yet)."""

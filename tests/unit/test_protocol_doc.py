@@ -82,6 +82,15 @@ def test_metric_table_matches_the_registry() -> None:
     assert documented == exposed
 
 
+def test_histogram_buckets_match() -> None:
+    from kf_service.telemetry import LATENCY_BUCKETS_S
+
+    line = TEXT.split("Histogram buckets (seconds):", 1)[1].split("\n\n", 1)[0]
+    scale = {"µs": 1e-6, "ms": 1e-3}
+    documented = [float(n) * scale[u] for n, u in re.findall(r"(\d+) (µs|ms)", line)]
+    assert documented == pytest.approx(list(LATENCY_BUCKETS_S), rel=1e-12)
+
+
 def test_flag_table_matches_the_command_line() -> None:
     parser = _parser()
     flags = {
