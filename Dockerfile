@@ -1,5 +1,5 @@
 # kf-service: the filtering daemon. Build: docker build -t kf-service .
-# Run:   docker run --network host -v $PWD/deploy:/etc/kf:ro kf-service
+# Run:   docker run --network host kf-service  (own config: -v $PWD/deploy:/etc/kf:ro)
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
