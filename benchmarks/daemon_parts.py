@@ -3,7 +3,7 @@
 The real ``kf-service`` (built-in defaults, no geometry) and ``benchmarks/relay.py`` are
 started as children of this script with a few of their functions wrapped in timers
 (the child mode below), driven in turn at 1 array × 200 fps (``latency.drive``) for
-two runs of ``--duration`` s each, and stopped; each then prints the median and p90 of
+two runs of ``--duration`` s each, and stopped; each then prints the median, p90 and p99 of
 every timed part over the second run's frames (the first run builds the shared start
 paths, as a fresh daemon's first stream does). ``in callback`` is the whole Zenoh
 callback of each, the figure to compare: it runs on a cold cache, once every 5 ms,
@@ -68,7 +68,12 @@ def _report(skip: int) -> None:
     """Print the parts' figures, without each part's first ``skip`` calls."""
     parts = {label: sorted(ns[skip:]) for label, ns in _times.items()}
     summary = {
-        label: (statistics.median(ns) * 1e-3, ns[int(0.9 * len(ns))] * 1e-3, len(ns))
+        label: (
+            statistics.median(ns) * 1e-3,
+            ns[int(0.9 * len(ns))] * 1e-3,
+            ns[int(0.99 * len(ns))] * 1e-3,
+            len(ns),
+        )
         for label, ns in parts.items()
         if ns
     }
@@ -148,12 +153,12 @@ def main() -> int:
             ("relay", relay_argv, relay_ep, "ready"),
         ):
             results[name] = measured(Target(name, argv, endpoint, ready), args.duration)
-    print("| process | part | median µs | p90 µs | calls |")
-    print("|---|---|---:|---:|---:|")
+    print("| process | part | median µs | p90 µs | p99 µs | calls |")
+    print("|---|---|---:|---:|---:|---:|")
     for name, (p50_s, parts) in results.items():
-        for label, (median, p90, calls) in parts.items():
-            print(f"| {name} | {label} | {median:.0f} | {p90:.0f} | {calls:.0f} |")
-        print(f"| {name} | end-to-end latency p50 | {p50_s * 1e6:.0f} | | |")
+        for label, (median, p90, p99, calls) in parts.items():
+            print(f"| {name} | {label} | {median:.0f} | {p90:.0f} | {p99:.0f} | {calls:.0f} |")
+        print(f"| {name} | end-to-end latency p50 | {p50_s * 1e6:.0f} | | | |")
     return 0
 
 

@@ -9,7 +9,8 @@ without a configured array geometry. Each is split into the first 20 s of a stre
 configuration, which builds the covariance path that banks share
 (``kf_service.core.fused``), and for a second stream, which replays it (an array that
 enters the view later, a restart). Prints median and p99 in µs and the ratio to the
-baseline.
+baseline. Then the same work after 20 s, paced as the daemon sees it: one frame every
+5 ms, the process asleep in between (its caches go cold), against back to back.
 
     python benchmarks/frame_cost.py
 """
@@ -80,9 +81,17 @@ def service_work(with_geometry: bool) -> Callable[[bytes], bytes]:
     return work
 
 
-def timings_us(work: Callable[[bytes], bytes], frames: list[bytes]) -> list[float]:
+#: Frames timed at 200 fps (5 s), after a stream's first 20 s.
+PACED = slice(4100, 5100)
+
+
+def timings_us(
+    work: Callable[[bytes], bytes], frames: list[bytes], pause_s: float = 0.0
+) -> list[float]:
     out = []
     for payload in frames:
+        if pause_s:
+            time.sleep(pause_s)
         start = time.perf_counter_ns()
         work(payload)
         out.append((time.perf_counter_ns() - start) * 1e-3)
@@ -112,6 +121,26 @@ def main() -> None:
         ):
             median, p99 = median_p99(times[window])
             print(f"| {label} | {part} | {median:.0f} | {p99:.0f} | {median / base_median:.1f}× |")
+
+    print("\n| after 20 s, 4 fiducials | back to back median µs | paced: median µs | p99 µs "
+          "| paced / back to back | paced vs relay paced |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|")
+    relay_paced = 0.0
+    for label, make in (
+        ("bare relay (baseline)", lambda: relay_work),
+        ("service, no geometry", lambda: service_work(False)),
+        ("service, with geometry", lambda: service_work(True)),
+    ):
+        runs = []
+        for pause_s in (0.0, 0.005):  # a fresh stream each, run to 20 s back to back
+            work = make()
+            for payload in frames[: PACED.start]:
+                work(payload)
+            runs.append(median_p99(timings_us(work, frames[PACED], pause_s)))
+        (back_to_back, _), (median, p99) = runs
+        relay_paced = relay_paced or median
+        print(f"| {label} | {back_to_back:.0f} | {median:.0f} | {p99:.0f} "
+              f"| {median / back_to_back:.1f}× | {median / relay_paced:.1f}× |")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -8,8 +8,9 @@ N arrays × 200 fps of 4 fiducials with the paper's noise, ``t_ns`` the schedule
 time with 20 µs of jitter (a tracker's clock), latency = receive time of the filtered
 frame − the time its raw frame was sent (one host, one clock). Runs
 alternate between the targets so that drift in the machine's load hits all alike.
-Prints p50/p99 latency and loss for each and the services' ratios to the relay, each
-service's own ``kf_processing_seconds`` p99 (from its /metrics histogram), and the
+Prints p50/p99 latency and loss for each and the services' ratios to the relay, the
+p50/p99 of each one's ``kf_processing_seconds`` histogram (arrival in the callback to
+put returned; the relay times itself the same way), and the
 largest number of arrays the default service holds at 200 fps with no loss and p99
 under 5 ms.
 
@@ -21,6 +22,7 @@ under 5 ms.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import socket
@@ -204,19 +206,33 @@ def drive(target: Target, n_arrays: int, rate_hz: float, duration_s: float, low:
         return Run(sent=sent, received=len(seen), latencies_s=latencies, send_rate_ratio=ratio)
 
 
-def processing_p99_s(metrics_url: str) -> tuple[float, int]:
-    """p99 upper bound of kf_processing_seconds from its buckets, and the sample count."""
+def processing_buckets(metrics_url: str) -> list[tuple[float, float]]:
+    """``kf_processing_seconds`` from a /metrics page: (upper bound s, cumulative count)."""
     text = urllib.request.urlopen(metrics_url, timeout=5).read().decode()
     buckets: list[tuple[float, float]] = []
     for line in text.splitlines():
         if line.startswith("kf_processing_seconds_bucket"):
             le = line.split('le="')[1].split('"')[0]
             buckets.append((float(le), float(line.split()[-1])))
-    total = buckets[-1][1]
+    return buckets
+
+
+def bucket_quantile(q: float, buckets: list[tuple[float, float]]) -> tuple[float, float]:
+    """The ``q`` quantile of a cumulative histogram: (estimate, upper bound of its bucket), s.
+
+    The estimate interpolates linearly inside the bucket, as Prometheus's
+    ``histogram_quantile`` does; the bound is what the buckets alone guarantee.
+    """
+    rank = q * buckets[-1][1]
+    lower, below = 0.0, 0.0
     for upper, count in buckets:
-        if count >= 0.99 * total:
-            return upper, int(total)
-    return float("inf"), int(total)
+        if count >= rank:
+            if math.isinf(upper):
+                return lower, upper
+            inside = count - below
+            return lower + (upper - lower) * ((rank - below) / inside if inside else 1.0), upper
+        lower, below = upper, count
+    return math.nan, math.inf
 
 
 def fmt_us(seconds: float) -> str:
@@ -246,8 +262,9 @@ def main() -> int:
                 "--listen", endpoint, "--metrics-port", str(metrics_port)]  # fmt: skip
         services[name] = (Target(name, argv, endpoint, "ready:"), metrics_port)
     service = services["service"][0]
-    relay_ep = f"tcp/127.0.0.1:{free_port()}"
-    relay_argv = [sys.executable, str(HERE / "relay.py"), "--listen", relay_ep]
+    relay_ep, relay_metrics_port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    relay_argv = [sys.executable, str(HERE / "relay.py"), "--listen", relay_ep,
+                  "--metrics-port", str(relay_metrics_port)]  # fmt: skip
     relay = Target("relay", relay_argv + (["--low-latency"] if low else []), relay_ep, "ready")
     targets = [services["service"][0], services["service+geometry"][0], relay]
     transport = "low-latency unicast" if low else "default"
@@ -257,11 +274,20 @@ def main() -> int:
         print("\n| arrays | target | p50 µs | p99 µs | loss | sender rate |")
         print("|---:|---|---:|---:|---:|---:|")
         summary = []
+        ports = {name: port for name, (_, port) in services.items()} | {"relay": relay_metrics_port}
+        metrics_urls = {name: f"http://127.0.0.1:{port}/metrics" for name, port in ports.items()}
+        processing: dict[int, dict[str, list[tuple[float, float]]]] = {}
         for n_arrays in (1, 16):
             runs: dict[str, list[Run]] = {target.name: [] for target in targets}
+            before = {name: processing_buckets(url) for name, url in metrics_urls.items()}
             for _ in range(args.repeats):
                 for target in targets:
                     runs[target.name].append(drive(target, n_arrays, 200.0, args.duration, low))
+            processing[n_arrays] = {
+                name: [(bound, count - was) for (bound, count), (_, was)
+                       in zip(processing_buckets(url), before[name], strict=True)]
+                for name, url in metrics_urls.items()
+            }  # fmt: skip
             medians = {}
             for name, rs in runs.items():
                 p50 = statistics.median(r.percentile(0.50) for r in rs)
@@ -279,10 +305,20 @@ def main() -> int:
                 print(f"| {n_arrays} | {name} | {m[name][0] / m['relay'][0]:.2f} | "
                       f"{m[name][1] / m['relay'][1]:.2f} |")  # fmt: skip
         print()
-        for name, (_, metrics_port) in services.items():
-            p99, count = processing_p99_s(f"http://127.0.0.1:{metrics_port}/metrics")
-            print(f"{name}: kf_processing_seconds p99 ≤ {p99 * 1e6:.0f} µs "
-                  f"(bucket bound, {count} frames)")  # fmt: skip
+        # Each target's own histogram over the runs of each load.
+        print("| arrays | target | kf_processing_seconds p50 µs | p99 µs | p99 bucket bound µs"
+              " | frames | p50 / p99 ratio to relay |")  # fmt: skip
+        print("|---:|---|---:|---:|---:|---:|---:|")
+        for n_arrays, by_target in processing.items():
+            quantiles = {
+                name: (bucket_quantile(0.5, b)[0], *bucket_quantile(0.99, b), b[-1][1])
+                for name, b in by_target.items()
+            }
+            relay_p50, relay_p99 = quantiles["relay"][:2]
+            for name, (p50, p99, bound, frames) in quantiles.items():
+                ratio = "" if name == "relay" else f"{p50 / relay_p50:.2f} / {p99 / relay_p99:.2f}"
+                print(f"| {n_arrays} | {name} | {fmt_us(p50)} | {fmt_us(p99)} | {fmt_us(bound)} "
+                      f"| {frames:.0f} | {ratio} |")  # fmt: skip
 
         print("\n| arrays | p99 µs | loss | sender rate | holds |")
         print("|---:|---:|---:|---:|---|")
