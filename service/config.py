@@ -13,6 +13,7 @@ import re
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 import yaml
 from pydantic import (
     BaseModel,
@@ -24,6 +25,7 @@ from pydantic import (
 )
 
 from .bus_settings import BusSettings
+from .core.geometry import is_collinear
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -196,30 +198,9 @@ class MetricsConfig(_Section):
     bind: str = "0.0.0.0"
 
 
-#: Fiducials of one array closer than this (mm), or all within it of one line, are a
-#: typing error: real arrays space them by tens of mm.
+#: Fiducials of one array closer than this are a typing error (mm): real arrays space
+#: them by tens of mm.
 MIN_FIDUCIAL_SPACING_MM = 1.0
-
-
-def _largest_line_distance_mm(points: list[Vector3]) -> float:
-    """How far the point farthest from the line through the two farthest-apart points
-    lies from it, mm (0 when every point is on that line)."""
-    a, b = max(
-        ((p, q) for i, p in enumerate(points) for q in points[i + 1 :]),
-        key=lambda pair: math.dist(*pair),
-    )
-    axis = [bj - aj for aj, bj in zip(a, b, strict=True)]
-    length = math.hypot(*axis)
-    farthest = 0.0
-    for point in points:
-        d = [pj - aj for aj, pj in zip(a, point, strict=True)]
-        cross = (
-            d[1] * axis[2] - d[2] * axis[1],
-            d[2] * axis[0] - d[0] * axis[2],
-            d[0] * axis[1] - d[1] * axis[0],
-        )
-        farthest = max(farthest, math.hypot(*cross) / length)
-    return farthest
 
 
 class ArrayConfig(_Section):
@@ -246,7 +227,7 @@ class ArrayConfig(_Section):
         closest = min(math.dist(a, b) for i, a in enumerate(points) for b in points[i + 1 :])
         if closest < MIN_FIDUCIAL_SPACING_MM:
             raise ValueError(f"two fiducials are {closest:.3g} mm apart: they must be distinct")
-        if _largest_line_distance_mm(points) < MIN_FIDUCIAL_SPACING_MM:
+        if is_collinear(np.array(points)):  # the fit's own test
             raise ValueError("the fiducials lie on one line: a rigid fit needs a plane")
         return value
 
