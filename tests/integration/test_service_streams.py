@@ -49,7 +49,7 @@ def service_on_bus(tmp_path: Path) -> Iterator[tuple[Service, Bus, Bus]]:
 def test_a_full_table_makes_room_by_dropping_the_stream_silent_longest(
     service_on_bus: tuple[Service, Bus, Bus], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    service, _bus, watcher = service_on_bus
+    service, service_bus, watcher = service_on_bus
     monkeypatch.setattr(app, "MAX_STREAMS", 2)
     monkeypatch.setattr(app, "FORGET_AFTER_S", 0.3)
     alerts: list[Alert] = []
@@ -60,7 +60,11 @@ def test_a_full_table_makes_room_by_dropping_the_stream_silent_longest(
             alerts.append(ALERT_DECODER.decode(payload))
 
     watcher.subscribe("kf/alerts/**", on_alert)
-    time.sleep(0.3)  # let the subscription reach the service's session
+    # The service's session knows the watcher's subscription before anything is sent.
+    probe = service_bus.session.declare_publisher("kf/alerts/t/old")
+    # (zenoh's stubs type matching_status as a bool; it is a MatchingStatus)
+    assert wait_until(lambda: probe.matching_status.matching, timeout_s=5.0)  # type: ignore[attr-defined]
+    probe.undeclare()  # type: ignore[no-untyped-call]
 
     service.on_raw(stream_key("kf", "raw", "t", "old"), _frame(0))
     service.on_raw(stream_key("kf", "raw", "t", "busy"), _frame(0))
