@@ -51,7 +51,7 @@ def test_a_full_table_makes_room_by_dropping_the_stream_silent_longest(
 ) -> None:
     service, service_bus, watcher = service_on_bus
     monkeypatch.setattr(app, "MAX_STREAMS", 2)
-    monkeypatch.setattr(app, "FORGET_AFTER_S", 0.3)
+    monkeypatch.setattr(app, "FORGET_AFTER_S", 0.6)
     alerts: list[Alert] = []
     lock = threading.Lock()
 
@@ -78,7 +78,7 @@ def test_a_full_table_makes_room_by_dropping_the_stream_silent_longest(
         return registry.get_sample_value("kf_frames_rejected_total", {"reason": "invalid"})
 
     assert rejected() == 1.0
-    time.sleep(0.35)
+    time.sleep(0.6)
     service.on_raw(stream_key("kf", "raw", "t", "busy"), _frame(1))  # "busy" speaks again
     service.on_raw(stream_key("kf", "raw", "t", "new"), _frame(1))  # "old" makes room
     assert set(service._streams) == {("t", "busy"), ("t", "new")}
