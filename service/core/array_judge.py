@@ -383,12 +383,12 @@ class ArrayJudge:
         through neither for up to a window; a drift stays away from both, so it takes
         more than ``clear_window`` such frames in a row to call the anchor broken.
         """
-        count = float(self._clear.count[row])
+        count = self._clear.count_rows[row]
         known = step.value()
         if known is None or count < self._clear.window // 2:
             return True, True  # too few frames yet (gated spikes leave gaps in the window)
         # Plain floats: three axes.
-        mean: list[float] = self._clear.mean()[row].tolist()
+        mean = self._clear.mean_rows()[row]
         step_mm: list[float] = known[0].tolist()
         level = self.settings.latch.on_level
         off_step = count * sum(
@@ -473,8 +473,8 @@ class ArrayJudge:
         elif seen:
             leave_out[row] = z_mm[row] - (fit.rotation @ g[row] + fit.translation_mm)
         self._clear.push(leave_out)
-        mean = self._clear.mean()[row]
-        count = float(self._clear.count[row])
+        mean = np.array(self._clear.mean_rows()[row])
+        count = self._clear.count_rows[row]
         if count == 0:
             return float("nan")
         level = count * float(np.sum((mean / self._sigma) ** 2))

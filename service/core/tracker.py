@@ -185,7 +185,7 @@ class ArrayTracker:
                 y = z_mm - prior.position_mm
                 nis_pred: list[float] = (y * y / prior.var_mm2).sum(axis=1).tolist()
                 # Every prediction within the gate (a NaN fails too): nothing to reject.
-                if self._any_over or not all(value <= gate.nis_gate for value in nis_pred):
+                if self._any_over or not _within(nis_pred, gate.nis_gate):
                     rejected = self._gate(nis_pred, gate, frame)
                     if any(rejected):
                         z_mm = z_mm.copy()
@@ -254,11 +254,11 @@ class ArrayTracker:
             return None
         if self.adaptive is not None:
             pair = self.adaptive.propose(z_mm, dt_s)
-            if pair is None or not _within(pair.output_nis, gate.nis_gate):
+            if pair is None or not _within(pair.output_nis.tolist(), gate.nis_gate):
                 return None
             return self.adaptive.take(pair)
         proposal = self.bank.propose(z_mm, dt_s)
-        if proposal is None or not _within(proposal.result.nis, gate.nis_gate):
+        if proposal is None or not _within(proposal.result.nis.tolist(), gate.nis_gate):
             return None
         return self.bank.take(proposal)
 
@@ -308,6 +308,6 @@ class ArrayTracker:
         )
 
 
-def _within(nis: FloatArray, level: float) -> bool:
+def _within(nis: list[float], level: float) -> bool:
     """Every NIS at most ``level`` (a NaN is not)."""
-    return all(value <= level for value in nis.tolist())
+    return all(value <= level for value in nis)
