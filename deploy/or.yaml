@@ -97,22 +97,66 @@ alerts:
   # Seconds without an accepted frame of an array before `stale` (checked by a timer,
   # every fifth of this, at most 20 ms apart). At least 0.01. Default 0.1.
   stale_after_s: 0.1
+  # Active alerts are published again this often, with `repeat: true`, so that a UI
+  # that missed an edge or joined late converges without asking. Seconds, at least
+  # 0.1. Default 1.0.
+  repeat_s: 1.0
+
+overload:
+  # A filtered frame is published within this many ms of its raw frame's arrival in
+  # the service, or not at all: past capacity the oldest frames of an array are shed
+  # (the newest wins), counted in kf_frames_shed_total, and the filter predicts
+  # across them. Default 20.
+  max_age_ms: 20.0
+  # `overload` (raised while an array sheds) clears after this many seconds without
+  # a shed frame. Default 1.0.
+  clear_after_s: 1.0
+
+limits:
+  # A raw payload larger than this many bytes is rejected as `malformed` before it
+  # is decoded; Zenoh itself drops messages a little larger. Default 65536.
+  max_payload_bytes: 65536
+  # (tracker, array) streams tracked at once. Default 4096.
+  max_streams: 4096
+  # With max_streams tracked, a new stream replaces the one silent longest if it has
+  # been silent this many seconds (else the new one is rejected). Default 60.
+  forget_after_s: 60.0
+  # Arrays listed in one state reply; the reply counts the rest. Default 256.
+  state_max_arrays: 256
+  # State queries answered per second, at most (the rest wait, and a flood overwrites
+  # the oldest waiting). Default 20.
+  state_replies_per_s: 20.0
 
 zenoh:
-  # `peer` needs no router; `client` goes through the routers in `connect`. Default peer.
-  mode: peer
-  # Endpoints to listen on, e.g. ["tcp/0.0.0.0:7447"]. Default [].
-  listen: []
-  # Endpoints to connect to, e.g. ["tcp/tracker-host:7447"]. Default [].
-  connect: []
+  # The keys commented out below are shown with their built-in values. They are left
+  # unset on purpose: with a Zenoh file (--zenoh-config deploy/zenoh/service.json5),
+  # only keys written here are applied on top of it, and the file speaks for the rest.
+  # Uncomment one to force it over any file.
+  #
+  # `peer` needs no router; `client` goes through the routers in `connect` (and, if
+  # the router is not up yet, waits for it, trying every 0.2 s). Default peer.
+  # mode: peer
   # Find peers on the LAN by UDP multicast. Naming an endpoint on the command line
   # turns it off for that run. Default true.
-  multicast_scouting: true
+  # multicast_scouting: true
   # Zenoh's low-latency unicast transport (no batching, no priority lanes). Every peer
   # of the session must set it alike. Default false; see docs/benchmarks.md.
-  low_latency: false
-  # A Zenoh JSON5 configuration for everything else (TLS, routers, ...), relative to
-  # this file; the keys above are applied on top of it. Default null.
+  # low_latency: false
+  # The lease this service announces, ms: the router (or a peer) that hears nothing
+  # from it for this long drops its link and its liveliness token, so a hung service
+  # looks dead to a UI within about this long. Default 1000.
+  # lease_ms: 1000
+  # Keep-alive messages sent per lease while there is nothing else to send. Default 4.
+  # keep_alive: 4
+  #
+  # Endpoints to listen on, e.g. ["tcp/0.0.0.0:7447"]; added to a file's. Default [].
+  listen: []
+  # Endpoints to connect to, e.g. ["tcp/tracker-host:7447"]; added to a file's.
+  # Default [].
+  connect: []
+  # A Zenoh JSON5 configuration for everything else (TLS, routers, access control;
+  # deploy/zenoh/service.json5), relative to this file; --zenoh-config overrides it.
+  # Default null.
   config_file: null
   # Key prefix: {prefix}/raw/..., {prefix}/filtered/..., {prefix}/alerts/... Default kf.
   prefix: kf
@@ -122,6 +166,11 @@ metrics:
   port: 9464
   # Address the metrics endpoint binds to. Default 0.0.0.0.
   bind: 0.0.0.0
+  # HTTPS for the metrics, with prometheus-client's own TLS: {certfile, keyfile,
+  # client_cafile, client_auth_required}, paths relative to this file; with
+  # client_auth_required, only scrapers holding a certificate from client_cafile are
+  # served (docs/deploy.md). Default null (plain HTTP).
+  tls: null
 
 # Arrays with a known geometry get a pose, occlusion detection and reconstruction of
 # missing or covered fiducials. `name` matches the {array} key segment; fiducials are

@@ -97,7 +97,13 @@ def main(argv: list[str] | None = None) -> int:
     registry = CollectorRegistry()
     metrics = Metrics(registry)
     try:
-        server, bound_port = serve(registry, port, loaded.service.metrics.bind)
+        tls = loaded.service.metrics.tls
+        server, bound_port = serve(
+            registry,
+            port,
+            loaded.service.metrics.bind,
+            None if tls is None else tls.resolved(args.config.parent),
+        )
     except OSError as exc:
         log.error("cannot serve metrics on %s:%d: %s", loaded.service.metrics.bind, port, exc)
         return 1

@@ -11,7 +11,7 @@ import hashlib
 import math
 import re
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
@@ -24,7 +24,14 @@ from pydantic import (
     model_validator,
 )
 
-from .bus_settings import BusSettings
+from .bus_settings import (
+    DEFAULT_KEEP_ALIVE,
+    DEFAULT_LEASE_MS,
+    DEFAULT_LOW_LATENCY,
+    DEFAULT_MODE,
+    DEFAULT_MULTICAST_SCOUTING,
+    BusSettings,
+)
 from .core.geometry import is_collinear
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -149,6 +156,8 @@ class AlertConfig(_Section):
     lost_after_frames: int = Field(40, ge=1)
     #: At least 10 ms (two frames at 200 fps): the timer looks a fifth of it apart.
     stale_after_s: float = Field(0.1, ge=0.01)
+    #: Active alerts are published again this often (``repeat: true``), s.
+    repeat_s: float = Field(1.0, ge=0.1, le=3600)
 
     @model_validator(mode="after")
     def _missing_before_lost(self) -> AlertConfig:
@@ -157,14 +166,47 @@ class AlertConfig(_Section):
         return self
 
 
-class ZenohConfig(_Section):
-    """How the service joins the bus and which key prefix it uses."""
+class OverloadConfig(_Section):
+    """Shedding past capacity: a filtered frame is published within ``max_age_ms`` of its
+    arrival in the service, or not at all (``kf_frames_shed_total``, alert ``overload``)."""
 
-    mode: Literal["peer", "client"] = "peer"
+    max_age_ms: PositiveFloat = 20.0
+    #: ``overload`` clears after this long without a shed frame of the array, s.
+    clear_after_s: PositiveFloat = 1.0
+
+
+class LimitsConfig(_Section):
+    """What one publisher or querier can cost the service."""
+
+    #: A raw payload larger than this is rejected as ``malformed`` before decoding.
+    max_payload_bytes: int = Field(65_536, ge=1024, le=16 * 2**20)
+    #: (tracker, array) streams tracked at once.
+    max_streams: int = Field(4096, ge=1, le=65_536)
+    #: With ``max_streams`` tracked, a new stream replaces the one silent longest if it
+    #: has been silent this long, s.
+    forget_after_s: PositiveFloat = 60.0
+    #: Arrays listed in one state reply (the rest are counted in ``arrays_total``).
+    state_max_arrays: int = Field(256, ge=1)
+    #: State queries answered per second at most; more wait in a ring of 16 and the
+    #: oldest are dropped.
+    state_replies_per_s: PositiveFloat = 20.0
+
+
+class ZenohConfig(_Section):
+    """How the service joins the bus and which key prefix it uses.
+
+    With a Zenoh file (``config_file`` or ``--zenoh-config``), only the keys this
+    section sets explicitly are applied on top of the file; without one, every key
+    takes the value below (``bus_settings.py`` holds the defaults).
+    """
+
+    mode: Literal["peer", "client"] = DEFAULT_MODE
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
-    multicast_scouting: bool = True
-    low_latency: bool = False
+    multicast_scouting: bool = DEFAULT_MULTICAST_SCOUTING
+    low_latency: bool = DEFAULT_LOW_LATENCY
+    lease_ms: int = Field(DEFAULT_LEASE_MS, ge=100)
+    keep_alive: int = Field(DEFAULT_KEEP_ALIVE, ge=1)
     config_file: Path | None = None
     prefix: str = "kf"
 
@@ -176,18 +218,63 @@ class ZenohConfig(_Section):
             raise ValueError("must be key chunks of letters, digits, '_', '-', '.' joined by '/'")
         return value
 
-    def bus_settings(self, base_dir: Path) -> BusSettings:
-        """The transport's settings; a relative ``config_file`` is relative to the YAML."""
+    def bus_settings(self, base_dir: Path, max_message_bytes: int | None = None) -> BusSettings:
+        """The transport's settings; a relative ``config_file`` is relative to the YAML.
+
+        Keys left out of the YAML stay unset (None), so that a Zenoh file speaks for
+        them; without a file the transport gives them the same defaults as here.
+        """
         config_file = self.config_file
         if config_file is not None and not config_file.is_absolute():
             config_file = base_dir / config_file
+        given = self.model_fields_set
+
+        def explicit(name: str) -> Any:
+            return getattr(self, name) if name in given else None
+
         return BusSettings(
-            mode=self.mode,
+            mode=explicit("mode"),
             listen=self.listen,
             connect=self.connect,
-            multicast_scouting=self.multicast_scouting,
-            low_latency=self.low_latency,
+            multicast_scouting=explicit("multicast_scouting"),
+            low_latency=explicit("low_latency"),
+            lease_ms=explicit("lease_ms"),
+            keep_alive=explicit("keep_alive"),
+            max_message_bytes=max_message_bytes,
             config_file=config_file,
+            wait_for_router=True,
+        )
+
+
+class MetricsTLSConfig(_Section):
+    """HTTPS for the metrics endpoint (prometheus-client's own TLS); paths are relative
+    to the YAML file."""
+
+    certfile: Path
+    keyfile: Path
+    #: CA that client certificates must chain to (mutual TLS), or None.
+    client_cafile: Path | None = None
+    #: Refuse scrapers without a certificate from ``client_cafile``.
+    client_auth_required: bool = False
+
+    @model_validator(mode="after")
+    def _auth_needs_ca(self) -> MetricsTLSConfig:
+        if self.client_auth_required and self.client_cafile is None:
+            raise ValueError("client_auth_required needs client_cafile")
+        return self
+
+    def resolved(self, base_dir: Path) -> MetricsTLSConfig:
+        """These settings with relative paths made relative to ``base_dir``."""
+
+        def under(path: Path | None) -> Path | None:
+            return path if path is None or path.is_absolute() else base_dir / path
+
+        return self.model_copy(
+            update={
+                "certfile": under(self.certfile),
+                "keyfile": under(self.keyfile),
+                "client_cafile": under(self.client_cafile),
+            }
         )
 
 
@@ -196,6 +283,7 @@ class MetricsConfig(_Section):
 
     port: int = Field(9464, ge=0, le=65535)
     bind: str = "0.0.0.0"
+    tls: MetricsTLSConfig | None = None
 
 
 #: Fiducials of one array closer than this are a typing error (mm): real arrays space
@@ -237,6 +325,8 @@ class ServiceConfig(_Section):
 
     filter: FilterConfig = FilterConfig()
     alerts: AlertConfig = AlertConfig()
+    overload: OverloadConfig = OverloadConfig()
+    limits: LimitsConfig = LimitsConfig()
     zenoh: ZenohConfig = ZenohConfig()
     metrics: MetricsConfig = MetricsConfig()
     arrays: tuple[ArrayConfig, ...] = ()
@@ -290,5 +380,12 @@ def load_config(path: Path) -> LoadedConfig:
     config_file = service.zenoh.bus_settings(path.parent).config_file
     if config_file is not None and not config_file.is_file():
         raise ConfigError(f"{path}: zenoh.config_file: no such file: {config_file}")
+    tls = service.metrics.tls
+    if tls is not None:
+        resolved = tls.resolved(path.parent)
+        for name in ("certfile", "keyfile", "client_cafile"):
+            file = getattr(resolved, name)
+            if file is not None and not file.is_file():
+                raise ConfigError(f"{path}: metrics.tls.{name}: no such file: {file}")
     digest = hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
     return LoadedConfig(path=path, digest=digest, service=service)

@@ -31,6 +31,8 @@ from .acceptance import (
 from .config import ServiceConfig
 from .core.tracker import ArrayTracker, FiducialStatus, TrackResult
 from .wire import (
+    SEVERITY,
+    STATUSES,
     Alert,
     AlertKind,
     ArrayState,
@@ -39,22 +41,11 @@ from .wire import (
     FilteredFrame,
     Pose,
     RawFrame,
-    Severity,
     Status,
 )
 
-STATUS_NAMES: tuple[Status, ...] = (
-    "init", "tracking", "coasting", "rejected", "reconstructed", "lost",
-)  # fmt: skip
-assert [s.name.lower() for s in FiducialStatus] == list(STATUS_NAMES)
-
-SEVERITY: dict[AlertKind, Severity] = {
-    "missing": "warning",
-    "lost": "critical",
-    "stale": "critical",
-    "occluded": "warning",
-    "geometry": "warning",
-}
+# The core's status codes index the contract's names.
+assert [s.name.lower() for s in FiducialStatus] == list(STATUSES)
 
 TrackerFactory = Callable[[list[int]], ArrayTracker]
 FloatArray = NDArray[np.float64]
@@ -401,7 +392,7 @@ class ArrayPipeline:
         fiducials = []
         statuses: list[Status] = []
         for row, fid in enumerate(self.ids):
-            status = STATUS_NAMES[codes[row]]
+            status = STATUSES[codes[row]]
             xyz, vel, std = positions[row], velocities[row], stds[row]
             # One sum per row: a NaN or an infinity anywhere makes it non-finite.
             if status == "lost" or not math.isfinite(sum(xyz) + sum(vel) + sum(std)):

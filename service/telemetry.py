@@ -17,15 +17,14 @@ import bisect
 import math
 import threading
 from collections.abc import Callable, Iterator
-from typing import Any, cast
+from pathlib import Path
+from typing import Any, Protocol, cast
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, start_http_server
 from prometheus_client.core import CounterMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.utils import floatToGoString
 
-#: Why a raw frame was rejected (the label values of kf_frames_rejected_total).
-REJECT_REASONS = ("malformed", "invalid", "duplicate", "out_of_order")
-ALERT_KINDS = ("missing", "lost", "stale", "occluded", "geometry")
+from .wire import ALERT_KINDS, REJECT_REASONS
 
 #: 10 µs to 50 ms, fine below 1 ms so that a p99 of a few hundred µs can be read
 #: (150 and 300 µs on either side of the 200 µs processing target).
@@ -33,6 +32,19 @@ LATENCY_BUCKETS_S = (
     10e-6, 20e-6, 50e-6, 100e-6, 150e-6, 200e-6, 300e-6, 500e-6,
     1e-3, 2e-3, 5e-3, 10e-3, 20e-3, 50e-3,
 )  # fmt: skip
+
+
+class MetricsTLS(Protocol):
+    """The TLS files of the metrics endpoint (``config.MetricsTLSConfig``)."""
+
+    @property
+    def certfile(self) -> Path: ...
+    @property
+    def keyfile(self) -> Path: ...
+    @property
+    def client_cafile(self) -> Path | None: ...
+    @property
+    def client_auth_required(self) -> bool: ...
 
 
 def _finite(value: float) -> bool:
@@ -215,7 +227,20 @@ class Metrics:
             self.frames_dropped.inc(frames)
 
 
-def serve(registry: CollectorRegistry, port: int, bind: str) -> tuple[Any, int]:
-    """Serve ``/metrics`` on ``bind:port`` in a daemon thread; return (server, port)."""
-    server, _thread = start_http_server(port, addr=bind, registry=registry)
+def serve(
+    registry: CollectorRegistry, port: int, bind: str, tls: MetricsTLS | None = None
+) -> tuple[Any, int]:
+    """Serve ``/metrics`` on ``bind:port`` in a daemon thread; return (server, port).
+
+    With ``tls``, over HTTPS (and mutual TLS when it names a client CA).
+    """
+    options: dict[str, Any] = {}
+    if tls is not None:
+        options = {
+            "certfile": str(tls.certfile),
+            "keyfile": str(tls.keyfile),
+            "client_cafile": None if tls.client_cafile is None else str(tls.client_cafile),
+            "client_auth_required": tls.client_auth_required,
+        }
+    server, _thread = start_http_server(port, addr=bind, registry=registry, **options)
     return server, int(server.server_port)

@@ -9,7 +9,7 @@ and newer peers keep understanding each other.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import msgspec
 
@@ -20,8 +20,28 @@ DEFAULT_PREFIX = "kf"
 
 Status = Literal["init", "tracking", "coasting", "rejected", "reconstructed", "lost"]
 Severity = Literal["info", "warning", "critical"]
-AlertKind = Literal["missing", "lost", "stale", "occluded", "geometry"]
+AlertKind = Literal["missing", "lost", "stale", "occluded", "geometry", "overload"]
+#: Why a raw frame was rejected: the label values of ``kf_frames_rejected_total``.
+RejectReason = Literal["malformed", "invalid", "duplicate", "out_of_order"]
 STREAMS = ("raw", "truth", "filtered", "alerts")
+
+# The enumerations as tuples, for the metrics' label values and the pipeline's tables:
+# one source, the Literals above.
+STATUSES: tuple[Status, ...] = get_args(Status)
+ALERT_KINDS: tuple[AlertKind, ...] = get_args(AlertKind)
+REJECT_REASONS: tuple[RejectReason, ...] = get_args(RejectReason)
+
+#: The severity of each alert kind (docs/protocol.md's table).
+SEVERITY: dict[AlertKind, Severity] = {
+    "missing": "warning",
+    "lost": "critical",
+    "stale": "critical",
+    "occluded": "warning",
+    "geometry": "warning",
+    "overload": "warning",
+}
+#: Longest key chunk ({tracker}, {array}) the service accepts, characters.
+MAX_KEY_CHUNK = 64
 
 
 class RawFiducial(msgspec.Struct, frozen=True):
@@ -77,10 +97,16 @@ class FilteredFrame(msgspec.Struct, frozen=True):
     fiducials: list[FilteredFiducial]
     pose: Pose | None = None
     v: int = PROTOCOL_VERSION
+    #: The service instance that published it (added in v1, so "" from older services).
+    instance: str = ""
 
 
 class Alert(msgspec.Struct, frozen=True):
-    """An edge-triggered alert: one message when raised (``active``), one when cleared."""
+    """An edge-triggered alert: one message when raised (``active``), one when cleared.
+
+    While active it is published again every ``alerts.repeat_s`` with ``repeat`` true,
+    so that a UI that missed the edge converges without asking.
+    """
 
     seq: int
     t_ns: int
@@ -91,6 +117,10 @@ class Alert(msgspec.Struct, frozen=True):
     value: float | None = None
     message: str = ""
     v: int = PROTOCOL_VERSION
+    #: The service instance that published it (added in v1, so "" from older services).
+    instance: str = ""
+    #: A repetition of an active alert, not a new edge (added in v1).
+    repeat: bool = False
 
 
 class FiducialState(msgspec.Struct, frozen=True):
@@ -185,14 +215,17 @@ def parse_stream_key(prefix: str, stream: str, key: str) -> tuple[str, str]:
         KeyExpressionError: the key has another depth, does not start with prefix/stream,
             or a chunk is a wildcard (``*``, ``**``, ``$*``): a put on ``kf/raw/*/femur``
             reaches the service's subscriber, and must not become a stream whose
-            output every ``femur`` subscriber would receive.
+            output every ``femur`` subscriber would receive; or a chunk is longer than
+            ``MAX_KEY_CHUNK``.
     """
     head = f"{prefix}/{stream}/"
     if not key.startswith(head):
-        raise KeyExpressionError(f"key {key!r} is not under {head}")
+        raise KeyExpressionError(f"key {key[:200]!r} is not under {head}")
     parts = key[len(head) :].split("/")
     if len(parts) != 2 or not all(parts):
-        raise KeyExpressionError(f"key {key!r} must be {head}{{tracker}}/{{array}}")
+        raise KeyExpressionError(f"key {key[:200]!r} must be {head}{{tracker}}/{{array}}")
     if "*" in key or "$" in key:
         raise KeyExpressionError(f"key {key!r} has a wildcard: name one tracker and one array")
+    if len(parts[0]) > MAX_KEY_CHUNK or len(parts[1]) > MAX_KEY_CHUNK:
+        raise KeyExpressionError(f"key {key[:100]!r}...: a chunk over {MAX_KEY_CHUNK} characters")
     return parts[0], parts[1]
