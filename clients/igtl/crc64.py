@@ -1,0 +1,42 @@
+"""CRC-64 as OpenIGTLink computes it over a message body.
+
+The polynomial is ECMA-182's, ``0x42F0E1EBA9EA3693``, processed most significant bit
+first, with an initial value of 0 and no final xor (``crc64`` in OpenIGTLink's
+``igtl_util.c``; catalogued as CRC-64/ECMA-182, check value ``0x6C40DF5F0B497347`` for
+``b"123456789"``). The header's CRC field holds it; 3D Slicer refuses a message whose
+body does not match.
+
+Pure Python, one table lookup per byte: about 0.1 µs a byte on this machine, so a
+TRANSFORM with its metadata costs ~15 µs and a four-fiducial POINT ~55 µs. The bridge
+packs each message once per header version, whatever the number of clients.
+"""
+
+from __future__ import annotations
+
+POLYNOMIAL = 0x42F0E1EBA9EA3693
+_MASK = (1 << 64) - 1
+
+
+def _table() -> tuple[int, ...]:
+    """The CRC of each byte value shifted in at the top: one lookup per byte."""
+    table = []
+    for byte in range(256):
+        crc = byte << 56
+        for _ in range(8):
+            crc = ((crc << 1) ^ POLYNOMIAL) & _MASK if crc >> 63 else (crc << 1) & _MASK
+        table.append(crc)
+    return tuple(table)
+
+
+_TABLE = _table()
+
+
+def crc64(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
+    """The CRC-64 of ``data``, continuing from ``crc`` (0 to start).
+
+    ``crc64(a + b) == crc64(b, crc64(a))``, so a body may be checked in pieces.
+    """
+    table, mask = _TABLE, _MASK
+    for byte in data:
+        crc = table[byte ^ (crc >> 56)] ^ ((crc << 8) & mask)
+    return crc
