@@ -62,9 +62,7 @@ def fiducial_class(status: str, occluded: bool) -> str:
     return "occluded" if occluded else _CLASS.get(status, "predicted")
 
 
-def fiducial_point(
-    fiducial: FilteredFiducial, occluded: bool, last_xyz: Vector3 | None
-) -> Point:
+def fiducial_point(fiducial: FilteredFiducial, occluded: bool, last_xyz: Vector3 | None) -> Point:
     """The POINT entry of one fiducial (see the module's table)."""
     kind = fiducial_class(fiducial.status, occluded)
     # a prediction says which (coasting or rejected); the other kinds are their name
