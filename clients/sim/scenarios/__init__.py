@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 from .base import PAPER_NOISE_STD_MM, Scenario
 
-NAMES = ("paper", "static", "motion", "occlusion", "dropout")
+NAMES = ("paper", "static", "motion", "occlusion", "dropout", "fast", "drift")
 
 
 def generator(name: str) -> Callable[..., Scenario]:
