@@ -4,21 +4,54 @@
 
 It reads the same JSON5 file as ``zenohd`` (mTLS, access control, endpoints), forces
 router mode, prints ``ready`` on stdout once it listens, and runs until SIGTERM or
-SIGINT (exit 0). A file Zenoh refuses exits 2 with Zenoh's reason; a router that cannot
-listen (the port is taken) exits 1. Access control, TLS and user/password checks run in
-Zenoh's routing core, so this router enforces them as ``zenohd`` does
-(``docs/deploy.md``).
+SIGINT (exit 0). ``--listen`` replaces the file's listen endpoints, as ``zenohd``'s own
+``--listen`` does (a test listens on ``tls/127.0.0.1:<free port>`` instead of the
+file's ``tls/0.0.0.0:7447``); everything else comes from the file. A file or endpoint
+Zenoh refuses exits 2 with Zenoh's reason; a router that cannot listen (the port is
+taken, a certificate is unreadable) exits 1. Access control, TLS and user/password
+checks run in Zenoh's routing core, so this router enforces them as ``zenohd`` does
+(``docs/deploy.md``). Relative certificate paths in the file are relative to the
+working directory, as for ``zenohd``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import signal
 import sys
+import tempfile
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 from kf_service.transport import Bus, BusError, BusSettings, zenoh_config
+
+
+@contextlib.contextmanager
+def listening_on(config_file: Path, endpoints: list[str]) -> Iterator[Path]:
+    """The Zenoh file to open: ``config_file`` itself, or with ``endpoints`` given, a
+    temporary copy of its settings whose listen endpoints are exactly ``endpoints``.
+
+    The transport adds command-line endpoints to a file's own, which is right for
+    clients; a router told where to listen must not also open the file's port. The copy
+    is Zenoh's own rendering of the parsed file (every setting, the access control
+    included), removed once the session has read it.
+
+    Raises:
+        BusError: Zenoh refuses the file or an endpoint.
+    """
+    parsed = zenoh_config(BusSettings(mode="router", config_file=config_file))
+    if not endpoints:
+        yield config_file
+        return
+    settings = json.loads(str(parsed))
+    settings["listen"]["endpoints"] = endpoints
+    with tempfile.TemporaryDirectory(prefix="kf-router-") as folder:
+        copy = Path(folder) / "router.json"
+        copy.write_text(json.dumps(settings))
+        yield copy
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,26 +61,34 @@ def main(argv: list[str] | None = None) -> int:
         "--config", required=True, type=Path, metavar="FILE", help="Zenoh JSON5 configuration"
     )
     parser.add_argument(
-        "--listen", action="append", default=[], metavar="EP", help="add a listen endpoint"
+        "--listen",
+        action="append",
+        default=[],
+        metavar="EP",
+        help="listen on EP instead of the file's endpoints (repeatable), as zenohd's --listen",
     )
     args = parser.parse_args(argv)
     if not args.config.is_file():
         print(f"kf-router: {args.config}: no such file", file=sys.stderr)
         return 2
-    settings = BusSettings(mode="router", listen=tuple(args.listen), config_file=args.config)
-    try:
-        zenoh_config(settings)
-    except BusError as exc:
-        print(f"kf-router: {args.config}: {exc}", file=sys.stderr)
-        return 2
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
-        bus = Bus(settings)
+        zenoh_config(BusSettings(listen=tuple(args.listen)))
     except BusError as exc:
-        print(f"kf-router: {exc}", file=sys.stderr)
-        return 1
+        print(f"kf-router: --listen: {exc}", file=sys.stderr)
+        return 2
+    try:
+        with listening_on(args.config, args.listen) as config_file:
+            try:
+                bus = Bus(BusSettings(mode="router", config_file=config_file))
+            except BusError as exc:
+                print(f"kf-router: {exc}", file=sys.stderr)
+                return 1
+    except BusError as exc:
+        print(f"kf-router: {args.config}: {exc}", file=sys.stderr)
+        return 2
     with bus:
         print("ready", flush=True)
         stop.wait()
