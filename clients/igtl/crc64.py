@@ -6,15 +6,29 @@ first, with an initial value of 0 and no final xor (``crc64`` in OpenIGTLink's
 ``b"123456789"``). The header's CRC field holds it; 3D Slicer refuses a message whose
 body does not match.
 
-Pure Python, one table lookup per byte: about 0.1 µs a byte on this machine, so a
-TRANSFORM with its metadata costs ~15 µs and a four-fiducial POINT ~55 µs. The bridge
-packs each message once per header version, whatever the number of clients.
+``crc64`` is anycrc's compiled CRC (carry-less multiplication): 0.6 µs for a
+four-fiducial POINT on this machine, against 75-150 µs for the table-driven definition
+below, which would have been most of the bridge's time per frame. ``crc64_reference``
+is that definition, one table lookup per byte, kept as the readable statement of what
+is computed; a unit test holds the two equal.
 """
 
 from __future__ import annotations
 
+import anycrc
+
 POLYNOMIAL = 0x42F0E1EBA9EA3693
 _MASK = (1 << 64) - 1
+_MODEL = anycrc.Model("CRC64-ECMA-182")
+
+
+def crc64(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
+    """The CRC-64 of ``data``, continuing from ``crc`` (0 to start).
+
+    ``crc64(a + b) == crc64(b, crc64(a))``, so a body may be checked in pieces.
+    """
+    value: int = _MODEL.calc(data, crc)
+    return value
 
 
 def _table() -> tuple[int, ...]:
@@ -31,11 +45,8 @@ def _table() -> tuple[int, ...]:
 _TABLE = _table()
 
 
-def crc64(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
-    """The CRC-64 of ``data``, continuing from ``crc`` (0 to start).
-
-    ``crc64(a + b) == crc64(b, crc64(a))``, so a body may be checked in pieces.
-    """
+def crc64_reference(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
+    """``crc64`` by its definition, a byte at a time (about 0.1 µs a byte)."""
     table, mask = _TABLE, _MASK
     for byte in data:
         crc = table[byte ^ (crc >> 56)] ^ ((crc << 8) & mask)

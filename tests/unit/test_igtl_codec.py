@@ -18,7 +18,7 @@ from pyigtl import messages as pyigtl_messages
 from kf_clients.igtl import codec, content
 from kf_clients.igtl.codec import CodecError, pack_message, parse_header, split_body
 from kf_clients.igtl.content import Point, Status
-from kf_clients.igtl.crc64 import crc64
+from kf_clients.igtl.crc64 import crc64, crc64_reference
 
 #: 1.7e9 s and a half: exact in a float, so pyigtl's float timestamp loses nothing.
 T_NS = 1_700_000_000_500_000_000
@@ -29,14 +29,16 @@ ROTATION = np.eye(3) + np.sin(0.7) * _K + (1 - np.cos(0.7)) * _K @ _K
 TRANSLATION = (-27.5, 35.25, 1230.125)
 
 
-def test_crc64_is_ecma_182_as_catalogued_and_as_crcmod_computes_it() -> None:
+def test_crc64_is_ecma_182_as_catalogued_as_crcmod_and_as_its_definition() -> None:
     assert crc64(b"123456789") == 0x6C40DF5F0B497347  # CRC-64/ECMA-182's check value
     assert crc64(b"") == 0
     rng = random.Random(7)
     for size in (1, 7, 58, 1000):
         data = bytes(rng.getrandbits(8) for _ in range(size))
-        assert crc64(data) == pyigtl_messages.CRC64(data), size
+        assert crc64(data) == pyigtl_messages.CRC64(data) == crc64_reference(data), size
         assert crc64(data[size // 2 :], crc64(data[: size // 2])) == crc64(data)
+        assert crc64_reference(data[size // 2 :], crc64_reference(data[: size // 2])) == crc64(data)
+    assert crc64_reference(b"123456789") == 0x6C40DF5F0B497347
 
 
 @pytest.mark.parametrize("ns", [0, 1, 5_000, 123_456_789, 500_000_000, 999_999_999])
