@@ -10,7 +10,8 @@ with one job:
   messages (pure);
 - ``decimate``: ``--rate``, newest wins; ``queue``: one client's bounded queue;
 - ``inbound``: what clients send, checked; ``client``: one connection;
-- ``intake``: the hand-off from Zenoh's callbacks; ``server``: the loop;
+- ``intake``: the hand-off from Zenoh's callbacks; ``streams``: which streams are
+  bridged; ``server``: the loop;
 - ``metrics``: Prometheus; ``cli``: the command.
 """
 

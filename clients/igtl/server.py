@@ -30,6 +30,7 @@ from .inbound import GarbageError
 from .intake import Intake, Sample
 from .messages import Outgoing
 from .metrics import BridgeMetrics
+from .streams import Stream, StreamGate
 from .translate import Translator
 
 log = logging.getLogger("kf_igtl")
@@ -37,7 +38,6 @@ log = logging.getLogger("kf_igtl")
 #: connected, s.
 HOUSEKEEPING_S = 1.0
 
-Stream = tuple[str, str]
 Trace = Callable[[Outgoing, int], None]
 
 
@@ -113,9 +113,7 @@ class Bridge:
         self._stopping = False
         self._next_housekeeping_s = 0.0
         self._superseded = 0
-        self._known: set[Stream] = set()
-        self._owners: dict[str, Stream] = {}
-        self._refused: set[Stream] = set()
+        self._gate = StreamGate(options.trackers)
         self._rate_log = RateLimitedLog(log, window_s=10.0)
 
     def stop(self) -> None:
@@ -193,7 +191,7 @@ class Bridge:
                 self._send(client, snapshot)
 
     def _alerted(self) -> list[Stream]:
-        return [s for s in self.translator.board.streams() if s not in self._refused]
+        return [s for s in self.translator.board.streams() if self._gate.served(s)]
 
     def _receive(self, client: ClientConnection) -> None:
         try:
@@ -295,38 +293,13 @@ class Bridge:
         if self.clients and time.monotonic() >= self._next_housekeeping_s:
             self._housekeeping()
 
-    def _accepts(self, stream: Stream) -> bool:
-        """Whether frames of ``stream`` are bridged (its tracker chosen, its names free)."""
-        if stream in self._known:
-            return True
-        if stream in self._refused:
-            return False
-        tracker, array = stream
-        if self.options.trackers and tracker not in self.options.trackers:
-            self._refused.add(stream)
-            return False
-        names = self.translator.names(tracker, array)
-        owner = self._owners.get(names.transform)
-        if owner is not None:
-            log.warning("not bridging %s/%s: its device names (%s...) are those of %s/%s; "
-                        "run one kf-igtl per tracker (--tracker) or rename the array",
-                        tracker, array, names.transform, *owner)  # fmt: skip
-            self._refused.add(stream)
-            self.translator.forget(tracker, array)
-            return False
-        self._owners[names.transform] = stream
-        self._known.add(stream)
-        log.info("bridging %s/%s as %s, %s, %s", tracker, array,
-                 names.transform, names.fiducials, names.status)  # fmt: skip
-        return True
-
     def _frame_stream(self, key: str) -> Stream | None:
         try:
             stream = parse_stream_key(self.options.prefix, "filtered", key)
         except KeyExpressionError as exc:
             self._undecodable("filtered", str(exc))
             return None
-        return stream if self._accepts(stream) else None
+        return stream if self._gate.admits(stream) else None
 
     def _forward(self, stream: Stream, sample: Sample) -> None:
         key, payload, arrival_ns = sample
@@ -347,7 +320,7 @@ class Bridge:
         except (KeyExpressionError, msgspec.DecodeError) as exc:
             self._undecodable("alerts", f"{key}: {exc}")
             return
-        if not self._accepts(stream):
+        if not self._gate.admits(stream):
             return
         messages = self.translator.alert(*stream, alert, arrival_ns, time.monotonic())
         self._broadcast(messages)
@@ -360,7 +333,7 @@ class Bridge:
         now_s = time.monotonic()
         self._next_housekeeping_s = now_s + HOUSEKEEPING_S
         for stream in self.translator.board.expire(now_s):
-            if stream not in self._refused:
+            if self._gate.served(stream):
                 self._broadcast([self.translator.status(*stream, time.time_ns())])
         for client in list(self.clients.values()):
             since = client.progress_s

@@ -96,19 +96,11 @@ class Translator:
     valid_only: bool = False
     _streams: dict[tuple[str, str], _Stream] = field(default_factory=dict)
 
-    def names(self, tracker: str, array: str) -> DeviceNames:
-        """The device names of a stream."""
-        return self._stream(tracker, array).names
-
     def _stream(self, tracker: str, array: str) -> _Stream:
         stream = self._streams.get((tracker, array))
         if stream is None:
             stream = self._streams[(tracker, array)] = _Stream(DeviceNames.of(array))
         return stream
-
-    def forget(self, tracker: str, array: str) -> None:
-        """Drop a stream's state."""
-        self._streams.pop((tracker, array), None)
 
     def frame(
         self, tracker: str, array: str, frame: FilteredFrame, arrival_ns: int

@@ -18,6 +18,7 @@ import struct
 import subprocess
 import threading
 import time
+import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,8 +63,6 @@ class RunningBridge:
 
     def sample(self, name: str, labels: str = "") -> float:
         """One series of a fresh scrape of the bridge's /metrics."""
-        import urllib.request
-
         wanted = f"{name}{{{labels}}}" if labels else name
         url = f"http://127.0.0.1:{self.metrics_port}/metrics"
         with urllib.request.urlopen(url, timeout=5) as response:
@@ -391,7 +390,8 @@ def test_an_occluded_edge_arrives_as_string_and_status(
     labels = [m.names[edge.fiducial - 1] for m in reader.decoded(POINTS)]
     assert f"F{edge.fiducial} occluded" in labels
     # and the stale edge at the end is the array's status then (critical)
-    assert statuses[-1][:3] == (7, statuses[-1][1], "stale")
+    code, _, name, _ = statuses[-1]
+    assert (code, name) == (7, "stale")
     assert bridge.sample("kf_igtl_garbage_total", 'reason="crc"') == 0
 
 
@@ -485,3 +485,20 @@ def test_an_idle_bridge_does_not_spin(
     after_client = bridge.cpu_s() - before
     assert idle < 0.1, f"{idle:.2f} s of CPU in 2 s with no client"
     assert after_client < 0.1, f"{after_client:.2f} s of CPU in 2 s after a client left"
+
+
+def test_a_bad_command_line_exits_2_and_a_taken_port_exits_1() -> None:
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*command("kf-igtl"), *args], capture_output=True, text=True,
+                              timeout=20, check=False)  # fmt: skip
+
+    assert run("--rate", "0").returncode == 2
+    assert run("--port", "70000").returncode == 2
+    assert run("--max-clients", "0").returncode == 2
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        done = run("--port", str(port), "--metrics-port", str(free_port()))
+    assert done.returncode == 1
+    assert f"cannot listen for OpenIGTLink on 127.0.0.1:{port}" in done.stderr

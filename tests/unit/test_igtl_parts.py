@@ -18,6 +18,7 @@ from kf_clients.igtl.messages import Outgoing
 from kf_clients.igtl.naming import DeviceNames, frame_name
 from kf_clients.igtl.queue import SendQueue
 from kf_clients.igtl.server import alert_stream
+from kf_clients.igtl.streams import StreamGate
 from kf_clients.igtl.translate import Translator
 from kf_service.wire import Alert, FilteredFiducial, FilteredFrame, KeyExpressionError, Pose
 
@@ -224,3 +225,14 @@ def test_an_alert_becomes_its_json_and_the_arrays_status() -> None:
     assert text.startswith('{"tracker":"cam","array":"tool","seq":7,')
     assert json.loads(text)["kind"] == "occluded" and json.loads(text)["fiducial"] == 3
     assert content.unpack_status(status.content)[:3] == (2, 1, "occluded")
+
+
+def test_streams_are_bridged_by_tracker_and_never_under_anothers_names() -> None:
+    gate = StreamGate(frozenset({"cam0", "cam1"}))
+    assert gate.admits(("cam0", "femur")) and gate.admits(("cam0", "femur"))
+    assert not gate.admits(("cam2", "tibia"))  # a tracker not chosen
+    assert not gate.admits(("cam1", "femur"))  # FemurToTracker is cam0's already
+    assert not gate.admits(("cam1", "Femur"))  # the same names, written otherwise
+    assert gate.admits(("cam1", "tibia"))
+    assert gate.served(("cam0", "femur")) and not gate.served(("cam1", "femur"))
+    assert StreamGate().admits(("any", "thing"))
