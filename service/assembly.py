@@ -52,17 +52,26 @@ def build_tracker(config: ServiceConfig, array: str, fiducial_ids: list[int]) ->
     fiducial (no pose, no occlusion tests).
     """
     f = config.filter
-    moving = switch = None
+    moving = switch = fast = None
     moving_p0 = f.adaptive.moving_p0_diag
     if f.model == "adaptive":
         a = f.adaptive
         moving = WhiteJerkNoise(a.moving_q_jerk_mm2_s5)
+        if a.fast_q_jerk_mm2_s5 is not None:
+            fast = WhiteJerkNoise(a.fast_q_jerk_mm2_s5)
         switch = SwitchSettings(
             enter_nis=a.enter_nis,
             smoothing=a.smoothing,
             still_speed_mm_s=a.still_speed_mm_s,
             still_frames=a.still_frames,
             settle_frames=a.settle_frames,
+            lag_level=a.lag_level,
+            lag_smoothing=a.lag_smoothing,
+            fast_enter_nis=a.fast_enter_nis,
+            fast_exit_nis=a.fast_exit_nis,
+            fast_warmup_frames=a.fast_warmup_frames,
+            coast_velocity_s=a.coast_velocity_s,
+            coast_accel_s=a.coast_accel_s,
         )
     gate = GateSettings(f.gate.nis_gate, f.gate.max_consecutive) if f.gate_on else None
     geometry = None
@@ -78,6 +87,7 @@ def build_tracker(config: ServiceConfig, array: str, fiducial_ids: list[int]) ->
         moving_noise=moving,
         moving_p0_diag=moving_p0,
         switch=switch,
+        fast_noise=fast,
         gate=gate,
         geometry=geometry,
     )

@@ -74,10 +74,11 @@ class _Section(BaseModel):
 
 
 class AdaptiveConfig(_Section):
-    """The motion-adaptive model (``model: adaptive``): still and moving banks, one switch.
+    """The motion-adaptive model (``model: adaptive``): still, moving and fast banks.
 
     The still model is the paper's ``Q = q·I`` (``filter.q``); the moving one is white
-    jerk with ``moving_q_jerk_mm2_s5``. See ``docs/robustness.md`` for how they were tuned.
+    jerk with ``moving_q_jerk_mm2_s5``, the fast one with ``fast_q_jerk_mm2_s5`` (null:
+    none). See ``docs/robustness.md`` for how they were tuned.
     """
 
     moving_q_jerk_mm2_s5: PositiveFloat = 1e5
@@ -87,6 +88,14 @@ class AdaptiveConfig(_Section):
     still_speed_mm_s: PositiveFloat = 5.0
     still_frames: int = Field(20, ge=1)
     settle_frames: int = Field(60, ge=1)
+    lag_level: float = Field(0.4, gt=0, lt=1)
+    lag_smoothing: float = Field(0.1, gt=0, le=1)
+    fast_q_jerk_mm2_s5: PositiveFloat | None = 1e8
+    fast_enter_nis: PositiveFloat = 12.0
+    fast_exit_nis: PositiveFloat = 4.0
+    fast_warmup_frames: int = Field(1, ge=1)
+    coast_velocity_s: PositiveFloat = 0.5
+    coast_accel_s: PositiveFloat = 0.05
 
 
 class GateConfig(_Section):

@@ -1,6 +1,6 @@
-"""The motion-adaptive filter: a still model and a moving model, one array-wide switch.
+"""The motion-adaptive filter: still, moving and fast models, one array-wide choice.
 
-Why two banks and a switch rather than one adaptive ``Q`` or a per-fiducial IMM:
+Why banks and a switch rather than one adaptive ``Q`` or a per-fiducial IMM:
 
 * The whole array moves rigidly, so "is it moving?" is one question per array, answered
   from every fiducial's innovations at once (a trimmed mean, so one covered fiducial
@@ -14,24 +14,42 @@ Why two banks and a switch rather than one adaptive ``Q`` or a per-fiducial IMM:
   paper's initialisation: ``x = [z, 0, 0]``, ``P = P0``) and the output returns to it
   once it has settled (``settle_frames``) with innovations that say "still". A still bank
   carried through motion would hold a velocity it cannot unlearn quickly.
+* "Still" means the still model is consistent, not that the array is slow: a drift of a
+  few mm/s that keeps changing (a limb settling) is lagged by the paper's ``Q``, and
+  its innovations say so by their whiteness (``consistency.Whiteness``) long before
+  their NIS does when the configured ``R`` overstates the tracker's noise.
+* Past the moving model (metres per second, tens of m/s²), a third, *fast* bank (white
+  jerk a thousand times the moving one) runs while the array moves and becomes the
+  output while the moving bank's innovations stay inconsistent (their smoothed trimmed
+  NIS above ``fast_enter_nis``), and gives it back once they are consistent again. The
+  moving bank keeps running, so its consistency stays observable: one bank whose ``Q``
+  was raised could not tell when the lower ``Q`` would fit again.
+* A fiducial that is not seen coasts; in the moving and fast banks its velocity and
+  acceleration decay while it does (``coast_velocity_s``, ``coast_accel_s``), so that a
+  constant-acceleration prediction does not carry it away for seconds.
 
-Units: NIS is dimensionless (3 dof per fiducial), speeds mm/s, frames are counts.
+Units: NIS and ρ are dimensionless (NIS: 3 dof per fiducial), speeds mm/s, times s,
+frames are counts.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
+from .consistency import Whiteness, trimmed_mean_nis
 from .kalman import FilterBank, Proposal, StepResult
 from .noise import ProcessNoise
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.intp]
+
+__all__ = ["MotionAdaptiveFilter", "Proposals", "SwitchSettings", "predict", "trimmed_mean_nis"]
 
 
 @dataclass(frozen=True)
@@ -46,6 +64,17 @@ class SwitchSettings:
             array may be still again, mm/s.
         still_frames: frames the speed must stay below that before the still bank restarts.
         settle_frames: frames the restarted still bank runs before it is used.
+        lag_level: the still bank's innovation whiteness (median lag-one
+            autocorrelation ρ over fiducials) above which it lags: moving.
+        lag_smoothing: EWMA weight of the newest frame in ρ, (0, 1].
+        fast_enter_nis: the moving bank's smoothed trimmed NIS above which the fast
+            bank is the output (with a fast bank).
+        fast_exit_nis: ... and below which the moving bank is the output again.
+        fast_warmup_frames: frames the fast bank runs after a start before it may be
+            the output.
+        coast_velocity_s: time constant of a coasting fiducial's velocity decay in the
+            moving and fast banks, s (``inf``: none).
+        coast_accel_s: the same for its acceleration, s.
     """
 
     enter_nis: float = 6.0
@@ -53,27 +82,13 @@ class SwitchSettings:
     still_speed_mm_s: float = 5.0
     still_frames: int = 20
     settle_frames: int = 60
-
-
-def trimmed_mean_nis(nis: FloatArray) -> float:
-    """Mean NIS of the updated fiducials without the largest one (NaN entries ignored).
-
-    Dropping the largest keeps one shifted or spiking fiducial from looking like motion.
-    Returns NaN when no fiducial was updated.
-    """
-    # Plain floats: at N = 4 one ``tolist`` beats the four numpy reductions it replaces.
-    # The sum runs left to right from 0.0, as numpy's does for fewer than 8 values, so
-    # the result is the same to the bit.
-    finite: list[float] = [value for value in nis.tolist() if math.isfinite(value)]
-    count = len(finite)
-    if count == 0:
-        return float("nan")
-    total = 0.0
-    for value in finite:
-        total += value
-    if count >= 3:
-        return (total - max(finite)) / (count - 1)
-    return total / count
+    lag_level: float = 0.4
+    lag_smoothing: float = 0.1
+    fast_enter_nis: float = 12.0
+    fast_exit_nis: float = 4.0
+    fast_warmup_frames: int = 1
+    coast_velocity_s: float = 0.5
+    coast_accel_s: float = 0.05
 
 
 class Prior(NamedTuple):
@@ -156,23 +171,28 @@ def _q00(noise: ProcessNoise, dt_s: float) -> float:
     return value
 
 
-class PairProposal(NamedTuple):
-    """Both banks' steps of one frame, computed and not taken
+class Proposals(NamedTuple):
+    """Every running bank's step of one frame, computed and not taken
     (``MotionAdaptiveFilter.propose``).
 
     Attributes:
         moving: the moving bank's step.
         still: the still bank's, or None while it waits to be restarted.
+        fast: the fast bank's, or None while it does not run.
         output_nis: NIS of the bank that was the output before this frame, (N,).
     """
 
     moving: Proposal
     still: Proposal | None
+    fast: Proposal | None
     output_nis: FloatArray
 
 
+_T = TypeVar("_T")
+
+
 class MotionAdaptiveFilter:
-    """Two filter banks over the same measurements and a still/moving switch.
+    """Filter banks over the same measurements and an array-wide choice of output.
 
     Args:
         n: fiducials in the array.
@@ -181,9 +201,10 @@ class MotionAdaptiveFilter:
         r_mm2: measurement variance per axis, mm², (3,).
         p0_diag: initial covariance diagonal of ``[p, v, a]`` of the still bank.
         settings: switch thresholds.
-        moving_p0_diag: the moving bank's, mm², (mm/s)², (mm/s²)²: a filter restarted on
-            a hand-held array may be moving at 100 mm/s, so ``P0 = 1`` would make it
-            trust ``v = 0`` and lag for a second.
+        moving_p0_diag: the moving and fast banks', mm², (mm/s)², (mm/s²)²: a filter
+            restarted on a moving array may be moving at metres per second, so a narrow
+            ``P0`` would make it trust ``v = 0`` and lag.
+        fast_noise: the fast model, run while the array moves; None for none.
     """
 
     def __init__(
@@ -195,69 +216,132 @@ class MotionAdaptiveFilter:
         p0_diag: tuple[float, float, float],
         settings: SwitchSettings,
         moving_p0_diag: tuple[float, float, float] = (1.0, 1e4, 1e6),
+        fast_noise: ProcessNoise | None = None,
     ) -> None:
+        self.n = n
         self.still = FilterBank(n, still_noise, r_mm2, p0_diag)
         self.moving_bank = FilterBank(n, moving_noise, r_mm2, moving_p0_diag)
+        self.fast_bank = (
+            FilterBank(n, fast_noise, r_mm2, moving_p0_diag) if fast_noise is not None else None
+        )
         self.settings = settings
+        #: The array is not still: the output is the moving or the fast bank.
         self.moving = False
+        #: The output is the fast bank.
+        self.fast = False
         self.motion_stat = float("nan")
+        #: The still bank's innovation whiteness, median ρ (NaN before enough frames).
+        self.lag_stat = float("nan")
+        #: The moving bank's smoothed trimmed NIS while the array moves (else NaN).
+        self.fast_stat = float("nan")
+        self._whiteness = Whiteness(n, settings.lag_smoothing, np.asarray(r_mm2, dtype=float))
         self._slow_frames = 0
         self._settled = settings.settle_frames  # the still bank starts with the stream
+        # Frames the fast bank has been stepped since it (re)started; -1: not running.
+        self._fast_run = -1
+        # (dt, velocity kept, acceleration kept) of the last coasting frame's decay.
+        self._keep = (math.nan, 1.0, 1.0)
         #: Consecutive frames the still bank has been the output (0 while moving).
         self.still_run = 0
 
     @property
     def output_bank(self) -> FilterBank:
         """The bank whose estimates are published this frame."""
-        return self.moving_bank if self.moving else self.still
+        return self._output_of(self.moving_bank, self.still, self.fast_bank)
+
+    def banks(self) -> list[FilterBank]:
+        """Every bank (still, moving and, if configured, fast)."""
+        if self.fast_bank is None:
+            return [self.still, self.moving_bank]
+        return [self.still, self.moving_bank, self.fast_bank]
 
     def reset(self, rows: BoolArray) -> None:
-        """Drop the filters of ``rows`` in both banks."""
-        self.still.reset(rows)
-        self.moving_bank.reset(rows)
+        """Drop the filters of ``rows`` in every bank."""
+        for bank in self.banks():
+            bank.reset(rows)
+        self._whiteness.forget(np.flatnonzero(rows).tolist())
+
+    def seed(self, rows: IntArray, velocity_mm_s: FloatArray, accel_mm_s2: FloatArray) -> None:
+        """Give the live filters of ``rows`` (M,) this velocity and acceleration, (M, 3)
+        each, in every bank that holds them (``FilterBank.set_motion``)."""
+        for bank in self.banks():
+            live = bank.group[rows] >= 0
+            if live.any():
+                bank.set_motion(rows[live], velocity_mm_s[live], accel_mm_s2[live])
 
     def step(self, z_mm: FloatArray, dt_s: float) -> StepResult:
-        """Step both banks on ``z_mm`` (N, 3) and return the output bank's result."""
+        """Step the running banks on ``z_mm`` (N, 3) and return the output bank's result."""
         moving = self.moving_bank.step(z_mm, dt_s)
         # Moving, with the still bank waiting to be restarted: it is not stepped, which
         # also spares the frame a second filter step.
         still = self.still.step(z_mm, dt_s) if self._settled >= 0 else None
-        return self._switch(moving, still)
+        fast = None
+        if self.fast_bank is not None and self._fast_run >= 0:
+            fast = self.fast_bank.step(z_mm, dt_s)
+        return self._switch(moving, still, fast, dt_s)
 
-    def propose(self, z_mm: FloatArray, dt_s: float) -> PairProposal | None:
-        """Both banks' steps as single products, not taken (``FilterBank.propose``).
+    def propose(self, z_mm: FloatArray, dt_s: float) -> Proposals | None:
+        """The running banks' steps as single products, not taken (``FilterBank.propose``).
 
         ``output_nis`` is the NIS of the bank that is the output before this frame, the
-        one whose prediction the spike gate judges. None when either bank needs
-        another step.
+        one whose prediction the spike gate judges. None when any bank needs another
+        step.
         """
-        if not math.isfinite(z_mm.sum()):  # some fiducial not seen: checked once for both
+        if not math.isfinite(z_mm.sum()):  # some fiducial not seen: checked once for all
             return None
         moving = self.moving_bank.propose_finite(z_mm, dt_s)
         if moving is None:
             return None
-        if self._settled < 0:
-            return PairProposal(moving, None, moving.result.nis)
-        still = self.still.propose_finite(z_mm, dt_s)
-        if still is None:
-            return None
-        output = moving if self.moving else still
-        return PairProposal(moving, still, output.result.nis)
+        still = fast = None
+        if self._settled >= 0:
+            still = self.still.propose_finite(z_mm, dt_s)
+            if still is None:
+                return None
+        if self.fast_bank is not None and self._fast_run >= 0:
+            fast = self.fast_bank.propose_finite(z_mm, dt_s)
+            if fast is None:
+                return None
+        output = self._output_of(moving, still, fast)
+        return Proposals(moving, still, fast, output.result.nis)
 
-    def take(self, proposal: PairProposal) -> StepResult:
-        """Take both steps of ``proposal`` and return the output bank's result."""
+    def take(self, proposal: Proposals, dt_s: float) -> StepResult:
+        """Take every step of ``proposal`` and return the output bank's result."""
         moving = self.moving_bank.take(proposal.moving)
         still = self.still.take(proposal.still) if proposal.still is not None else None
-        return self._switch(moving, still)
+        fast = None
+        if proposal.fast is not None and self.fast_bank is not None:
+            fast = self.fast_bank.take(proposal.fast)
+        return self._switch(moving, still, fast, dt_s)
 
-    def _switch(self, moving: StepResult, still: StepResult | None) -> StepResult:
-        """Decide still or moving from this frame's results (``still`` None: that bank
-        was not stepped) and return the output bank's."""
-        result = self._decide(moving, still)
+    def _output_of(self, moving: _T, still: _T | None, fast: _T | None) -> _T:
+        """Which of this frame's three (bank, step, result) is the output's."""
+        if self.fast and fast is not None:
+            return fast
+        if self.moving or still is None:
+            return moving
+        return still
+
+    def _switch(
+        self, moving: StepResult, still: StepResult | None, fast: StepResult | None, dt_s: float
+    ) -> StepResult:
+        """Decide the output from this frame's results (None: that bank was not stepped),
+        look after the fast bank and the coasting filters; the output bank's result."""
+        if fast is not None:
+            self._fast_run += 1
+            started = fast.initialised
+            if started.any():
+                self._seed_fast(started)
+        was_moving = self.moving
+        self._decide(moving, still)
+        if self.fast_bank is not None:
+            self._decide_fast(moving, fast, was_moving)
+        if not moving.updated.all():
+            self._coast(moving, dt_s)
         self.still_run = 0 if self.moving else self.still_run + 1
-        return result
+        return self._output_of(moving, still, fast)
 
-    def _decide(self, moving: StepResult, still: StepResult | None) -> StepResult:
+    def _decide(self, moving: StepResult, still: StepResult | None) -> None:
+        """Still or moving (``self.moving``), and the still bank's restarts."""
         s = self.settings
         if still is None:
             self._slow_frames = (
@@ -265,22 +349,76 @@ class MotionAdaptiveFilter:
             )
             if self._slow_frames >= s.still_frames:
                 self.still.reset(np.ones(self.still.n, dtype=bool))
-                self.motion_stat = float("nan")
+                self.motion_stat = self.lag_stat = float("nan")
+                self._whiteness.reset()
                 self._settled = 0
-            return moving
+            return
         frame_stat = trimmed_mean_nis(still.nis)
         if math.isfinite(frame_stat):
             if math.isfinite(self.motion_stat):
                 self.motion_stat += s.smoothing * (frame_stat - self.motion_stat)
             else:
                 self.motion_stat = frame_stat
+        self.lag_stat = self._whiteness.update(still.innovation_mm)
         self._settled += 1
-        if self.motion_stat > s.enter_nis and self._settled >= s.settle_frames // 2:
-            # The still bank lags: it is motion (or a restarted bank caught it moving).
+        lags = self.motion_stat > s.enter_nis or self.lag_stat > s.lag_level
+        if lags and self._settled >= s.settle_frames // 2:
+            # The still bank lags: it is motion, or a drift the still model cannot
+            # follow (or a restarted bank caught it moving).
             self.moving = True
             self._slow_frames = 0
             self._settled = -1  # must be restarted before it is trusted again
-            return moving
+            return
         if self.moving and self._settled >= s.settle_frames:
             self.moving = False
-        return moving if self.moving else still
+
+    def _decide_fast(self, moving: StepResult, fast: StepResult | None, was_moving: bool) -> None:
+        """Moving or fast (``self.fast``) from the moving bank's innovations; the fast
+        bank starts when the array starts moving and stops when it is still."""
+        s = self.settings
+        if not self.moving:
+            self.fast = False
+            self.fast_stat = float("nan")
+            self._fast_run = -1
+            return
+        if not was_moving or self._fast_run < 0:
+            # Every filter starts at its next measurement (and takes the moving bank's
+            # motion then): the fast model forgets its old state within frames anyway.
+            assert self.fast_bank is not None
+            self.fast_bank.reset(np.ones(self.n, dtype=bool))
+            self._fast_run = 0
+        frame_stat = trimmed_mean_nis(moving.nis)
+        if math.isfinite(frame_stat):
+            if math.isfinite(self.fast_stat):
+                self.fast_stat += s.smoothing * (frame_stat - self.fast_stat)
+            else:
+                self.fast_stat = frame_stat
+        if fast is None or self._fast_run < s.fast_warmup_frames:
+            self.fast = False
+        elif self.fast:
+            self.fast = not self.fast_stat < s.fast_exit_nis
+        else:
+            self.fast = self.fast_stat > s.fast_enter_nis
+
+    def _seed_fast(self, started: BoolArray) -> None:
+        """The fast bank's filters that started on this frame take the moving bank's
+        velocity and acceleration (where it has them)."""
+        assert self.fast_bank is not None
+        rows = np.flatnonzero(started & self.moving_bank.initialised)
+        if rows.size:
+            x = self.moving_bank.x
+            self.fast_bank.set_motion(rows, x[rows, :, 1], x[rows, :, 2])
+
+    def _coast(self, moving: StepResult, dt_s: float) -> None:
+        """Decay the motion of the moving and fast banks' coasting filters."""
+        s = self.settings
+        dt_keep, keep_v, keep_a = self._keep
+        if dt_s != dt_keep:
+            keep_v, keep_a = math.exp(-dt_s / s.coast_velocity_s), math.exp(-dt_s / s.coast_accel_s)
+            self._keep = (dt_s, keep_v, keep_a)
+        for bank in (self.moving_bank, self.fast_bank):
+            if bank is None or (bank is self.fast_bank and self._fast_run <= 0):
+                continue
+            coasting = bank.initialised & ~moving.updated
+            if coasting.any():
+                bank.damp(np.flatnonzero(coasting), keep_v, keep_a)

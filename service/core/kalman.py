@@ -183,6 +183,35 @@ class FilterBank:
         self._compact_groups()
         self._after_regroup()
 
+    def set_motion(
+        self, rows: IntArray, velocity_mm_s: FloatArray, accel_mm_s2: FloatArray
+    ) -> None:
+        """Replace the velocity and acceleration of the live filters ``rows`` (M,).
+
+        ``velocity_mm_s`` and ``accel_mm_s2`` are (M, 3). The covariance is left as it
+        is: this seeds a filter that has just (re)started at its measurement (``v = a =
+        0``, ``P = P0``) with the motion its array's other fiducials show, which ``P0``
+        then treats as its prior mean. Not part of the paper's filter.
+        """
+        # A fresh buffer: the last result may hold views of this one.
+        self._w = self._w.copy()
+        x = self.x
+        x[rows, :, 1] = velocity_mm_s
+        x[rows, :, 2] = accel_mm_s2
+
+    def damp(self, rows: IntArray, keep_velocity: float, keep_accel: float) -> None:
+        """Shrink the velocity and acceleration of the coasting filters ``rows`` (M,).
+
+        Multiplies them by ``keep_velocity`` and ``keep_accel`` (in [0, 1]) once: a
+        fiducial that is not seen is predicted with less and less of the motion it last
+        had, rather than a constant acceleration carried for seconds. The covariance is
+        left as it is. Not part of the paper's filter.
+        """
+        self._w = self._w.copy()
+        x = self.x
+        x[rows, :, 1] *= keep_velocity
+        x[rows, :, 2] *= keep_accel
+
     @property
     def x(self) -> FloatArray:
         """The filter states, shape (N, 3, 3): fiducial × axis × ``[p, v, a]`` (a view)."""

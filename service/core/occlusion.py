@@ -54,6 +54,9 @@ def nis_gate(
 
     Only a minority may be rejected: if more than ``(n_seen − 1) // 2`` fiducials exceed
     the gate together, the array itself moved unexpectedly and every measurement is kept.
+    With fewer than three seen nothing is rejected: a spike is one fiducial jumping while
+    at least two others agree with their predictions, and with one or two seen the
+    array's own acceleration (a turn about the other) looks the same.
     """
     rows = gate_rows(nis.tolist(), gate, over_run.tolist(), max_consecutive)
     return np.array(rows, dtype=np.bool_).reshape(nis.shape)
@@ -68,7 +71,7 @@ def gate_rows(
         for value, run in zip(nis, over_run, strict=True)
     ]
     n_seen = sum(1 for value in nis if math.isfinite(value))
-    if sum(over) > max(1, (n_seen - 1) // 2):
+    if sum(over) > (n_seen - 1) // 2:
         return [False] * len(over)
     return over
 

@@ -9,8 +9,14 @@ fiducial lost. The order of one step:
 
 1. predict every filter and gate single-frame spikes (``occlusion.gate_rows``); on
    the usual frame the filter's proposed step answers the gate, since its innovations
-   are the predictions' errors, and is taken as it is;
-2. step the filter (one bank, or the still/moving pair of ``adaptive``);
+   are the predictions' errors, and is taken as it is. A fiducial seen again after a
+   gap is not judged by its coasted prediction alone (``reacquire``): if that
+   prediction misses, the other fiducials' rigid fit vouches for the measurement (its
+   filter restarts there and is trusted at once) or refutes it (rejected, a spike);
+   without geometry the return is taken;
+2. step the filter (one bank, or the still/moving/fast banks of ``adaptive``); a filter
+   that (re)started on this frame takes the rigid motion of the array's other
+   fiducials (``reacquire.rigid_rate``) instead of ``v = a = 0``;
 3. with geometry, ``array_judge.ArrayJudge``: the occlusion tests name a shifted
    fiducial, the pose is fitted to the trusted filtered positions and the others are
    reconstructed from it.
@@ -28,10 +34,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .adaptive import MotionAdaptiveFilter, SwitchSettings, predict
-from .array_judge import ArrayJudge, FrameInputs, GeometrySettings, PoseEstimate
+from .array_judge import (
+    COAST_TRUST_FRAMES,
+    ArrayJudge,
+    FrameInputs,
+    GeometrySettings,
+    PoseEstimate,
+)
 from .kalman import FilterBank, StepResult
 from .noise import ProcessNoise
 from .occlusion import gate_rows
+from .reacquire import Vouch, rigid_rate
 from .status import COASTING, INIT, LOST, REJECTED, TRACKING, FiducialStatus
 
 __all__ = [
@@ -105,6 +118,7 @@ class ArrayTracker:
         moving_noise: the moving model; with it the tracker is motion-adaptive.
         moving_p0_diag: the moving model's initial covariance diagonal.
         switch: thresholds of the still/moving switch (with ``moving_noise``).
+        fast_noise: the fast model (with ``moving_noise``), None for none.
         gate: the spike gate, or None for none (the paper).
         geometry: the array's geometry and occlusion settings, or None (no pose).
     """
@@ -119,6 +133,7 @@ class ArrayTracker:
         moving_noise: ProcessNoise | None = None,
         moving_p0_diag: tuple[float, float, float] = (1.0, 1e4, 1e6),
         switch: SwitchSettings | None = None,
+        fast_noise: ProcessNoise | None = None,
         gate: GateSettings | None = None,
         geometry: GeometrySettings | None = None,
     ) -> None:
@@ -127,7 +142,14 @@ class ArrayTracker:
         self.adaptive: MotionAdaptiveFilter | None = None
         if moving_noise is not None:
             self.adaptive = MotionAdaptiveFilter(
-                n, noise, moving_noise, r_mm2, p0_diag, switch or SwitchSettings(), moving_p0_diag
+                n,
+                noise,
+                moving_noise,
+                r_mm2,
+                p0_diag,
+                switch or SwitchSettings(),
+                moving_p0_diag,
+                fast_noise,
             )
             self.bank = self.adaptive.still
         else:
@@ -148,12 +170,25 @@ class ArrayTracker:
         # leaves the pose fit and is reconstructed.
         self._frame = 0
         self._born = [0] * n
+        # The same for the judge's trust, except that a filter restarted where the
+        # geometry vouched for its measurement is trusted at once.
+        self._trust_born = [0] * n
         self._last_used = [0] * n
+        # The last frame each fiducial was seen (a finite row, used or rejected): one
+        # not seen on the frame before is returning from a gap.
+        self._last_seen = [0] * n
         self._no_rows = [False] * n  # never written: the usual "rejected"
+        # Rows the geometry vouched for on this frame's return: trusted at once.
+        self._trust_now: list[int] = []
         self._all_tracking = np.full(n, TRACKING, dtype=np.int8)
         self._all_tracking.flags.writeable = False
         self.geometry = geometry
         self.judge = ArrayJudge(n, geometry, self.r_mm2) if geometry is not None else None
+        self.vouch = (
+            Vouch(geometry.geometry_mm, self.r_mm2, gate.nis_gate if gate else 30.0)
+            if geometry is not None
+            else None
+        )
 
     def _output_bank(self) -> FilterBank:
         return self.adaptive.output_bank if self.adaptive is not None else self.bank
@@ -166,7 +201,7 @@ class ArrayTracker:
             self.bank.reset(rows)
         for row in np.flatnonzero(rows).tolist():
             self._over_run[row] = 0
-            self._born[row] = self._frame
+            self._born[row] = self._trust_born[row] = self._frame
         if self.judge is not None:
             self.judge.drop(rows)
 
@@ -179,6 +214,13 @@ class ArrayTracker:
         result = self._usual_step(z_mm, dt_s)
         usual = result is not None
         if result is None:
+            seen = [
+                math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+                for x, y, z in z_mm.tolist()
+            ]
+            last_seen = self._last_seen
+            back = frame - 1
+            returning = [hit and last < back for hit, last in zip(seen, last_seen, strict=True)]
             if self.gate is not None:
                 gate = self.gate
                 prior = predict(self._output_bank(), dt_s)
@@ -187,13 +229,29 @@ class ArrayTracker:
                 # Every prediction within the gate (a NaN fails too): nothing to reject.
                 if self._any_over or not _within(nis_pred, gate.nis_gate):
                     rejected = self._gate(nis_pred, gate, frame)
+                    review = self.vouch is not None or (
+                        self.adaptive is not None and self.adaptive.fast
+                    )
+                    if any(returning) or (any(rejected) and review):
+                        rejected = self._returns(
+                            z_mm, seen, returning, prior.position_mm, nis_pred, rejected
+                        )
                     if any(rejected):
                         z_mm = z_mm.copy()
                         z_mm[np.array(rejected)] = np.nan
+                elif any(returning):
+                    self._returns(z_mm, seen, returning, prior.position_mm, nis_pred, rejected)
+            self._last_seen = [
+                frame if hit else last for hit, last in zip(seen, last_seen, strict=True)
+            ]
             if self.adaptive is not None:
                 result = self.adaptive.step(z_mm, dt_s)
             else:
                 result = self.bank.step(z_mm, dt_s)
+            if result.initialised.any():
+                result = self._seed(result)
+        else:
+            self._last_seen = [frame] * n
         output = self._output_bank()
         if usual or (rejected is self._no_rows and result.updated.all()):
             # Every filter live and updated: TRACKING throughout, nothing coasts.
@@ -201,6 +259,12 @@ class ArrayTracker:
             self._last_used = [frame] * n
         else:
             status = self._status_slow(output, result, rejected, frame)
+        if self._trust_now:
+            # Re-acquired through the geometry: trusted from this frame on.
+            mature = self.geometry.clear_window + 1 if self.geometry is not None else 0
+            for row in self._trust_now:
+                self._trust_born[row] = frame - mature
+            self._trust_now = []
         moving = self.adaptive is not None and self.adaptive.moving
         if self.judge is None:
             return TrackResult(
@@ -221,7 +285,7 @@ class ArrayTracker:
                 output.initialised,
                 moving,
                 still_run,
-                np.array([frame - born for born in self._born], dtype=np.int64),
+                np.array([frame - born for born in self._trust_born], dtype=np.int64),
                 np.array([frame - used for used in self._last_used], dtype=np.int64),
                 measured_mm,
             )
@@ -241,6 +305,106 @@ class ArrayTracker:
             moving=moving,
         )
 
+    def _returns(
+        self,
+        z_mm: FloatArray,
+        seen: list[bool],
+        returning: list[bool],
+        predicted_mm: FloatArray,
+        nis_pred: list[float],
+        rejected: list[bool],
+    ) -> list[bool]:
+        """The gate's verdict, reviewed where the geometry or a gap has a say.
+
+        A fiducial seen again after a gap (``returning``) whose live filter's coasted
+        prediction misses (NIS above the gate), or whose gap was longer than
+        ``COAST_TRUST_FRAMES`` on a moving array (its coasted velocity is stale), is
+        restarted at the measurement: trusted at once when the other fiducials' rigid
+        fit vouches for it, rejected as a spike when that fit refutes it, simply
+        restarted when nothing can tell. A filter that is not live (the pipeline dropped
+        it) restarts anyway, trusted at once if vouched. A fiducial that was seen on the
+        last frame and fails the gate is not rejected when the geometry vouches for it:
+        it is the array turning faster than its filter, not a spike; nor, while the fast
+        model is the output, when the geometry cannot tell.
+        """
+        assert self.gate is not None
+        level = self.gate.nis_gate
+        live: list[bool] = self._output_bank().initialised.tolist()
+        moving = self.adaptive is not None and self.adaptive.moving
+        fast = self.adaptive is not None and self.adaptive.fast
+        stale_before = self._frame - 1 - COAST_TRUST_FRAMES
+        restart = [False] * self.n
+        out = list(rejected)
+        for row in range(self.n):
+            if not returning[row]:
+                if out[row]:
+                    verdict = self._vouched(z_mm, seen, row, predicted_mm[row])
+                    # Past the moving model only the geometry can call it a spike.
+                    if verdict or (verdict is None and fast):
+                        out[row] = False
+                continue
+            if not live[row]:
+                if self._vouched(z_mm, seen, row) is True:
+                    self._trust_now.append(row)
+                continue
+            stale = moving and self._last_seen[row] < stale_before
+            if nis_pred[row] <= level and not stale:
+                continue  # its coasted prediction holds: an ordinary update
+            # A miss is for the geometry to confirm; a stale prediction that happens to
+            # be near is not, so only the measurement's agreement is asked then.
+            missed = nis_pred[row] > level
+            verdict = self._vouched(z_mm, seen, row, predicted_mm[row] if missed else None)
+            if verdict is False and missed:
+                out[row] = True
+                continue
+            out[row] = False
+            restart[row] = True
+            if verdict:
+                self._trust_now.append(row)
+        if any(restart):
+            self.reset(np.array(restart))
+        return out
+
+    def _vouched(
+        self,
+        z_mm: FloatArray,
+        seen: list[bool],
+        row: int,
+        predicted_mm: FloatArray | None = None,
+    ) -> bool | None:
+        """``Vouch.judge`` of ``row`` against the other seen fiducials (None: no geometry)."""
+        if self.vouch is None:
+            return None
+        others = np.array([hit and i != row for i, hit in enumerate(seen)])
+        return self.vouch.judge(z_mm, row, others, predicted_mm)
+
+    def _seed(self, result: StepResult) -> StepResult:
+        """Filters that started on this frame take the rigid motion of the others.
+
+        The others are the output bank's fiducials that took a measurement on this
+        frame; their posterior velocities and accelerations, fitted as a rigid motion,
+        give the velocity and acceleration at the started fiducial's measurement. With
+        no such other fiducial a filter starts at rest, as the paper's does.
+        """
+        started = result.initialised
+        others = result.updated
+        if not others.any():
+            return result
+        output = self._output_bank()
+        points = result.position_mm[others]
+        velocities = result.velocity_mm_s[others]
+        accels = output.x[others, :, 2]
+        rows = np.flatnonzero(started)
+        v = np.array([rigid_rate(points, velocities, result.position_mm[r]) for r in rows])
+        a = np.array([rigid_rate(points, accels, result.position_mm[r]) for r in rows])
+        if self.adaptive is not None:
+            self.adaptive.seed(rows, v, a)
+        else:
+            self.bank.set_motion(rows, v, a)
+        velocity = result.velocity_mm_s.copy()
+        velocity[rows] = v
+        return result._replace(velocity_mm_s=velocity)
+
     def _usual_step(self, z_mm: FloatArray, dt_s: float) -> StepResult | None:
         """The usual frame's filter step, or None if this frame needs the gate's verdict.
 
@@ -256,7 +420,7 @@ class ArrayTracker:
             pair = self.adaptive.propose(z_mm, dt_s)
             if pair is None or not _within(pair.output_nis.tolist(), gate.nis_gate):
                 return None
-            return self.adaptive.take(pair)
+            return self.adaptive.take(pair, dt_s)
         proposal = self.bank.propose(z_mm, dt_s)
         if proposal is None or not _within(proposal.result.nis.tolist(), gate.nis_gate):
             return None
@@ -287,7 +451,7 @@ class ArrayTracker:
         started: list[bool] = result.initialised.tolist()
         for i in range(self.n):
             if not live_rows[i]:
-                self._born[i] = frame
+                self._born[i] = self._trust_born[i] = frame
             if updated[i]:
                 self._last_used[i] = frame
         # The precedence of the codes: lost, then rejected, then init, then updated.
