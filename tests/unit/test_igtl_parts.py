@@ -87,12 +87,19 @@ def _v2_status(device: str = "Hello") -> bytes:
 
 
 def test_the_inbound_parser_reads_messages_in_any_split_and_learns_version_2() -> None:
-    stream = pack_message("STRING", "Hi", 5, content.string("x")) + _v2_status()
+    stream = (
+        pack_message("STRING", "Hi", 5, content.string("x"))
+        + pack_message("GET_STATUS", "Dev", 5, b"")  # an empty body
+        + _v2_status()
+    )
     parser = InboundParser()
     headers = []
     for i in range(0, len(stream), 7):
         headers += parser.feed(stream[i : i + 7])
-    assert [(h.type_name, h.version) for h in headers] == [("STRING", 1), ("STATUS", 2)]
+    assert [(h.type_name, h.version) for h in headers] == [
+        ("STRING", 1), ("GET_STATUS", 1), ("STATUS", 2),
+    ]  # fmt: skip
+    assert [h.type_name for h in InboundParser().feed(stream)] == ["STRING", "GET_STATUS", "STATUS"]
 
 
 @pytest.mark.parametrize(
@@ -107,8 +114,21 @@ def test_the_inbound_parser_reads_messages_in_any_split_and_learns_version_2() -
 )
 def test_garbage_is_named(garbage: bytes, reason: str) -> None:
     with pytest.raises(GarbageError) as caught:
-        InboundParser().feed(garbage)
+        InboundParser(max_body=65_536).feed(garbage)
     assert caught.value.reason == reason
+
+
+def test_a_large_message_is_checked_as_it_comes_and_ignored() -> None:
+    image = pack_message("IMAGE", "CT", 5, bytes(range(256)) * 4000)  # 1 MB a user pushes
+    parser = InboundParser()
+    headers = []
+    for i in range(0, len(image), 60_000):
+        headers += parser.feed(image[i : i + 60_000])
+    assert [(h.type_name, h.body_size) for h in headers] == [("IMAGE", 1_024_000)]
+    corrupt = bytearray(image)
+    corrupt[-1] ^= 1
+    with pytest.raises(GarbageError, match="CRC"):
+        InboundParser().feed(bytes(corrupt))
 
 
 def _alert(kind: str, active: bool, fiducial: int | None = None, repeat: bool = False,
