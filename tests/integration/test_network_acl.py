@@ -39,7 +39,7 @@ from pathlib import Path
 
 import pytest
 
-from kf_service.transport import Bus, BusError, BusSettings, Publisher
+from kf_service.transport import Bus, BusError, BusSettings, Publisher, zenoh_config
 from kf_service.wire import (
     ALERT_DECODER,
     FILTERED_DECODER,
@@ -160,11 +160,12 @@ class Room:
     control: Publisher | None = None
     control_seq: int = 0
 
-    def open(self, role: str, site: Path | None = None) -> Bus:
+    def open(self, role: str, site: Path | None = None, endpoint: str | None = None) -> Bus:
         """A session from the shipped ``deploy/zenoh/{role}.json5`` with the router's
-        test endpoint added, opened in ``site`` (default: the room's folder). The
-        caller closes it (``with``)."""
-        settings = BusSettings(config_file=ZENOH / f"{role}.json5", connect=(self.endpoint,))
+        test endpoint (or ``endpoint``) added, opened in ``site`` (default: the room's
+        folder). The caller closes it (``with``)."""
+        settings = BusSettings(config_file=ZENOH / f"{role}.json5",
+                               connect=(endpoint or self.endpoint,))  # fmt: skip
         with inside(site or self.folder):
             return Bus(settings)
 
@@ -654,3 +655,40 @@ def test_a_client_refuses_a_router_from_another_authority(room: Room) -> None:
             Bus(settings).close()
     finally:
         assert stop(proc) == 0
+
+
+# ---- zenohd turns the admin space on: the access control still keeps it closed --------
+
+
+@pytest.mark.parametrize("access_control", [True, False], ids=["shipped", "acl-off-control"])
+def test_the_admin_space_zenohd_enables_answers_nobody(room: Room, access_control: bool) -> None:
+    # zenohd enables the admin space (@/...) whatever the file says (kf-router keeps the
+    # file's `enabled: false`). Run the shipped file as zenohd would, admin space on:
+    # no identity is granted @/**, so a UI's query gets nothing. The control, with the
+    # access control off, shows that the same query does reach the admin space.
+    settings = json.loads(str(zenoh_config(BusSettings(config_file=ZENOH / "router.json5"))))
+    settings["adminspace"]["enabled"] = True
+    settings["access_control"]["enabled"] = access_control
+    folder = room.folder / f"adminspace-{access_control}"
+    folder.mkdir()
+    (folder / "router.json").write_text(json.dumps(settings))
+    port = free_port()
+    proc = start(
+        [*command("kf-router"), "--config", str(folder / "router.json"),
+         "--listen", f"tls/127.0.0.1:{port}"],
+        room.folder, folder / "router.log",
+    )  # fmt: skip
+    try:
+        wait_for_line(folder / "router.log", "ready", proc, timeout_s=15.0)
+        with room.open("ui", endpoint=f"tls/localhost:{port}") as ui:
+            # the router's own part of the admin space (a session answers for itself
+            # under @/<its own id>/session/..., which is not the router's to guard)
+            (router_id,) = ui.session.info.routers_zid()
+            replies = ui.query(f"@/{router_id}/**", timeout_s=2.0)
+    finally:
+        assert stop(proc) == 0
+    print(f"admin space query, access control {access_control}: {len(replies)} replies")
+    if access_control:
+        assert replies == []
+    else:
+        assert replies, "the control query found no admin space: the test shows nothing"
