@@ -157,3 +157,28 @@ def test_readers_send_nothing(cn: str) -> None:
     sent = {m for m, f, _ in rights(cn) if f == "ingress"}
     assert sent <= {"declare_subscriber", "declare_liveliness_subscriber",
                     "liveliness_query", "query"}  # fmt: skip
+
+
+def test_docs_deploy_lists_exactly_the_rights_of_router_json5() -> None:
+    # docs/deploy.md's security table is what IT and a regulator read: it must be the file.
+    text = (ZENOH.parents[1] / "docs" / "deploy.md").read_text()
+    table = text.split("| rule | identity | messages | flows | key expressions | why |", 1)[1]
+    documented = set()
+    for line in table.split("\n\n", 1)[0].splitlines():
+        if not line.startswith("| `"):
+            continue  # the header's end, the separator
+        rule, identity, messages, flows, keys, why = (c.strip() for c in line.strip("|").split("|"))
+        assert why, f"{rule}: no reason given"
+        documented.add((rule.strip("`"), identity, frozenset(messages.split(", ")),
+                        frozenset(flows.split(", ")),
+                        frozenset(k.strip("`") for k in keys.split(", "))))  # fmt: skip
+    acl = parsed("router")["access_control"]
+    names = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    owner = {rule: ", ".join(cn for s in p["subjects"] for cn in names[s])
+             for p in acl["policies"] for rule in p["rules"]}  # fmt: skip
+    granted = {
+        (r["id"], owner[r["id"]], frozenset(r["messages"]), frozenset(r["flows"]),
+         frozenset(r["key_exprs"]))
+        for r in acl["rules"]
+    }  # fmt: skip
+    assert documented == granted
