@@ -7,16 +7,18 @@ frames, gaps of seconds). What is simulated, and why:
 - **The body** (``FAST_GEOMETRY_MM``): four markers of a non-coplanar, asymmetric rigid
   body 60–130 mm across (the unique pairwise distances a motion-capture rigid body
   needs), about its centroid; ``geometry_mm`` takes another array (the paper's).
-- **The motion**: pauses (the array truly still) between moves. Each move carries the
-  centre along a straight line and turns the body about a random axis, both on one
-  minimum-jerk profile ``s(τ) = 10τ³ − 15τ⁴ + 6τ⁵``. Its target peak speed is drawn
-  log-uniformly from 20 mm/s to ``max_speed_mm_s`` (3 m/s), so every speed band from a
-  creep to a swing gets its share of frames; its duration is then the shortest that
-  keeps every marker within ``max_speed_mm_s`` and ``max_accel_mm_s2`` (30 m/s²),
-  stretched by a random factor. The bounds hold by construction: each move's peak
-  speed and acceleration (centripetal part included) are evaluated on its unit profile
-  and scale as 1/T and 1/T² (a unit test checks them with finite differences on the
-  frames). A move that would leave ``WORKSPACE_MM`` of the start heads back.
+- **The motion**: pauses (the array truly still, 0.1–0.8 s) between moves. Each move
+  carries the centre along a straight line and turns the body about a random axis, both
+  on one minimum-jerk profile ``s(τ) = 10τ³ − 15τ⁴ + 6τ⁵``. One move in seven is a
+  creep: 5–30 mm/s at its peak for 1–3 s (a slow repositioning while markers drop out,
+  where the real take's false alarms were). The others peak at a speed drawn
+  log-uniformly from 20 mm/s to ``max_speed_mm_s`` (3 m/s); half of them are swings, as
+  short as keeps every marker within ``max_speed_mm_s`` and ``max_accel_mm_s2``
+  (30 m/s²) and up to 1.5× that, half sweeps of 0.2–1.5 s. The bounds hold by
+  construction: each move's peak speed and acceleration (centripetal part included) are
+  evaluated on its unit profile and scale as 1/T and 1/T², and no move is shorter than
+  they allow (a unit test checks them with finite differences on the frames). A move
+  that would leave ``WORKSPACE_MM`` of the start heads back.
 - **Dropouts**: each marker on its own alternates seen and missing spells, missing in
   ``dropout_fraction`` (25 %) of the frames on average after a 0.5 s lead-in. Missing
   spells are flickers (1–3 frames, half of them), short gaps (4–40 frames, 35 %) and
@@ -48,6 +50,10 @@ DROPOUT_FRACTION = 0.25
 MAX_GAP_S = 2.0
 #: Slowest target peak speed of a move, mm/s.
 MIN_PEAK_SPEED_MM_S = 20.0
+#: Share of the moves that are creeps, their peak speeds (mm/s) and durations (s).
+CREEP_SHARE = 0.15
+CREEP_SPEED_MM_S = (5.0, 30.0)
+CREEP_S = (1.0, 3.0)
 #: Moves keep the centre within this distance of where it started, mm.
 WORKSPACE_MM = 600.0
 #: Frames at the start with every marker seen (the tracker and the filters start).
@@ -135,11 +141,25 @@ def fast_poses(
             rotations[k : k + length] = rotation
             offsets[k : k + length] = offset
         else:
-            peak = math.exp(rng.uniform(math.log(MIN_PEAK_SPEED_MM_S), math.log(max_speed_mm_s)))
-            # A minimum-jerk move peaks at 1.875 L / T in speed and 5.77 L / T² in
-            # acceleration; its duration is at least what the acceleration bound allows
-            # at this peak speed, and at least 0.2 s, stretched by up to 2×.
-            duration_s = max(3.08 * peak / max_accel_mm_s2, 0.2) * rng.uniform(1.0, 2.0)
+            kind = rng.uniform()
+            if kind < CREEP_SHARE:
+                # A creep: a slow, long repositioning, the array barely moving.
+                peak = math.exp(rng.uniform(math.log(CREEP_SPEED_MM_S[0]),
+                                            math.log(CREEP_SPEED_MM_S[1])))  # fmt: skip
+                duration_s = rng.uniform(*CREEP_S)
+            else:
+                peak = math.exp(
+                    rng.uniform(math.log(MIN_PEAK_SPEED_MM_S), math.log(max_speed_mm_s))
+                )
+                # A minimum-jerk move peaks at 1.875 L / T in speed and 5.77 L / T² in
+                # acceleration, so at this peak speed it lasts at least what the
+                # acceleration bound allows. Half the moves are swings near that bound, the
+                # others sweeps of 0.2–1.5 s.
+                shortest = 3.08 * peak / max_accel_mm_s2
+                if kind < CREEP_SHARE + (1.0 - CREEP_SHARE) / 2:
+                    duration_s = max(shortest, 0.2) * rng.uniform(1.0, 1.5)
+                else:
+                    duration_s = max(shortest, rng.uniform(0.2, 1.5))
             path_mm = peak * duration_s / 1.875
             share = rng.uniform(0.5, 1.0)  # of the path that is translation
             direction = _unit(rng)
