@@ -14,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from .wire import PROTOCOL_VERSION, RawFrame
+from .wire import PROTOCOL_VERSION, RawFrame, RejectReason
 
 FloatArray = NDArray[np.float64]
 
@@ -38,7 +38,7 @@ _NOT_SEEN = (math.nan, math.nan, math.nan)
 class FrameRejectedError(Exception):
     """A frame that fails a check; ``reason`` is a kf_frames_rejected_total label."""
 
-    def __init__(self, reason: str, detail: str) -> None:
+    def __init__(self, reason: RejectReason, detail: str) -> None:
         super().__init__(detail)
         self.reason = reason
         self.detail = detail

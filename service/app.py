@@ -1,10 +1,20 @@
-"""The daemon's wiring: bus in, pipeline, bus out, metrics, stale timer.
+"""The daemon's wiring: bus in, ingest, one worker, pipeline, bus out, metrics.
 
-One raw sample's path (all of it on Zenoh's callback thread, nothing that blocks):
-decode with msgspec → the array's ``ArrayPipeline.on_frame`` → publish the filtered
-frame, then any alert edges → count. A timer thread calls ``on_tick`` for ``stale``
-and refreshes the gauges. Bad input is counted and logged (rate-limited), never
-raised.
+Two kinds of thread touch a frame, and only the first is Zenoh's:
+
+* Zenoh's callback stamps the raw sample's arrival and files it in its stream's inbox
+  (``ingest.Ingest``), replacing any frame still waiting there, and returns.
+* The worker (``Service.run``, the main thread) takes streams in turn: a frame older
+  than ``overload.max_age_ms`` is shed; otherwise it is decoded, given to the stream's
+  ``ArrayPipeline``, and its filtered frame and alert edges are published, unless the
+  step itself took the frame past its age bound. Between frames, at most every
+  ``tick_period_s``, the worker raises ``stale`` and clears ``overload``, repeats active
+  alerts every ``alerts.repeat_s``, answers state queries within their rate, drops
+  evicted streams and refreshes the gauges.
+
+Every put is congestion control DROP, so no consumer can stall the worker; only the
+worker touches a stream's pipeline, so no lock guards it. Bad input is counted and
+logged (rate-limited), never raised.
 """
 
 from __future__ import annotations
@@ -12,54 +22,80 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import partial
 
 import msgspec
 
 from . import __version__
-from .acceptance import FrameRejectedError
 from .assembly import build_tracker
 from .config import LoadedConfig
-from .pipeline import ArrayPipeline, FrameOutcome
+from .ingest import Inbox, Ingest, Taken
+from .pipeline import ArrayPipeline
 from .ratelimit import RateLimitedLog
-from .telemetry import FrameCounts, Metrics
-from .transport import Bus
+from .telemetry import Metrics, StreamCounts
+from .transport import Bus, Publisher, QueryInbox
 from .wire import (
     RAW_DECODER,
     ActiveAlert,
     Alert,
-    KeyExpressionError,
-    RawFrame,
+    RejectReason,
     ServiceState,
     alert_key,
     encode,
     liveliness_key,
-    parse_stream_key,
     state_key,
     stream_key,
 )
 
 log = logging.getLogger("kf_service")
 
-#: More (tracker, array) streams than this is a misbehaving publisher, not a theatre.
-MAX_STREAMS = 4096
-#: With ``MAX_STREAMS`` streams tracked, a new one replaces the one silent longest, if
-#: it has been silent this long (s): a publisher that cycled through array names must
-#: not lock new arrays out until a restart.
-FORGET_AFTER_S = 60.0
+#: Queries on the state key held for the worker at most (Zenoh's ring drops the oldest).
+QUERY_RING = 16
+#: How often the gauges are refreshed, s.
+GAUGE_PERIOD_S = 0.5
+#: Lines per window (10 s) that a kind of normal event may log: alert edges, restarts,
+#: new streams. A stream that restarts 10,000 times prints a handful of lines.
+LOG_BURST = 20
+
+
+class _LazyPublisher:
+    """A stream's publisher, declared at its first put (a stream whose first frame is
+    refused never declares one) and undeclared by ``close``."""
+
+    def __init__(self, bus: Bus, key: str) -> None:
+        self._bus = bus
+        self._key = key
+        self._publisher: Publisher | None = None
+
+    @property
+    def open(self) -> bool:
+        """Whether a publisher is declared now."""
+        return self._publisher is not None
+
+    def __call__(self, payload: bytes) -> None:
+        if self._publisher is None:
+            self._publisher = self._bus.publisher(self._key)
+        self._publisher(payload)
+
+    def close(self) -> None:
+        """Undeclare the publisher, if one was declared."""
+        if self._publisher is not None:
+            self._publisher.close()
+            self._publisher = None
 
 
 @dataclass
 class _Stream:
+    """The worker's state of one stream."""
+
     pipeline: ArrayPipeline
-    publish: Callable[[bytes], None]
-    #: Its per-frame metrics, updated under ``lock``.
-    counts: FrameCounts
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    #: Taken out of the table (``Service._forget_one_silent``): a frame that fetched
-    #: it just before starts a new stream instead.
-    dropped: bool = False
+    publish: _LazyPublisher
+    counts: StreamCounts
+    #: Frames taken but shed for their age since the last one given to the pipeline.
+    shed_late: int = 0
 
 
 class Service:
@@ -67,212 +103,289 @@ class Service:
 
     Args:
         loaded: the validated configuration.
-        instance: this instance's name (liveliness and state keys).
+        instance: this instance's name (liveliness and state keys, ``instance`` fields).
         metrics: the metric families to record into.
+        clock: monotonic ns (the service's own clock for ages and silences).
     """
 
-    def __init__(self, loaded: LoadedConfig, instance: str, metrics: Metrics) -> None:
-        self.config = loaded.service
+    def __init__(
+        self,
+        loaded: LoadedConfig,
+        instance: str,
+        metrics: Metrics,
+        clock: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        config = self.config = loaded.service
         self.digest = loaded.digest
         self.instance = instance
-        self.prefix = self.config.zenoh.prefix
+        self.prefix = config.zenoh.prefix
         self.metrics = metrics
-        self._streams: dict[tuple[str, str], _Stream] = {}
-        self._streams_lock = threading.Lock()
-        self._bus: Bus | None = None
-        self._accepting = False
-        self._started_s = time.monotonic()
+        self._clock = clock
         self._log = RateLimitedLog(log)
-        stale_s = self.config.alerts.stale_after_s
-        #: How often the timer looks for stale streams: a fifth of the stale limit, and
+        self._events = RateLimitedLog(log, burst=LOG_BURST)
+        self._max_age_ns = round(config.overload.max_age_ms * 1e6)
+        self.ingest = Ingest(
+            self.prefix,
+            metrics.stream_counts,
+            metrics.unassigned,
+            self._refused,
+            config.limits.max_streams,
+            round(config.limits.forget_after_s * 1e9),
+            clock,
+        )
+        self._streams: dict[str, _Stream] = {}
+        self._bus: Bus | None = None
+        self._queries: QueryInbox | None = None
+        self._started_ns = clock()
+        stale_s = config.alerts.stale_after_s
+        #: How often the worker looks for stale streams: a fifth of the stale limit, and
         #: at least every 20 ms.
         self.tick_period_s = min(0.02, stale_s / 5.0)
+        self._next_repeat_ns = self._next_gauges_ns = self._started_ns
+        self._query_tokens = 1.0
+        self._last_tick_ns = self._started_ns
 
     # -- life cycle ---------------------------------------------------------------------
 
     def attach(self, bus: Bus) -> None:
         """Subscribe to raw frames and declare the liveliness token and state queryable."""
         self._bus = bus
-        self._accepting = True
-        bus.subscribe(f"{self.prefix}/raw/**", self.on_raw)
-        bus.queryable(state_key(self.prefix, self.instance), self.state_json)
+        limit = self.config.limits.max_payload_bytes
+        bus.subscribe(
+            f"{self.prefix}/raw/**",
+            self.ingest.offer,
+            max_bytes=limit,
+            on_oversize=lambda key, size: self.ingest.refuse(
+                key, "malformed", f"payload of {size} bytes (> {limit})"
+            ),
+        )
+        self._queries = bus.query_inbox(state_key(self.prefix, self.instance), QUERY_RING)
         bus.liveliness_token(liveliness_key(self.prefix, self.instance))
 
-    def stop_accepting(self) -> None:
-        """Ignore samples from now on (the bus is about to close)."""
-        self._accepting = False
+    def serve(self, stop: threading.Event) -> None:
+        """The worker: frames in turn, the timer's work between them, until ``stop``."""
+        next_tick_ns = self._clock()
+        period_ns = round(self.tick_period_s * 1e9)
+        while not stop.is_set():
+            wait_s = max(0.0, (next_tick_ns - self._clock()) * 1e-9)
+            self.process(wait_s)
+            now_ns = self._clock()
+            if now_ns >= next_tick_ns:
+                self.tick(now_ns)
+                next_tick_ns = now_ns + period_ns
+        self.ingest.close()
 
-    # -- the hot path -----------------------------------------------------------------------
-
-    def on_raw(self, key: str, payload: bytes) -> None:
-        """Zenoh callback for ``{prefix}/raw/**``: never raises."""
-        arrival_ns = time.perf_counter_ns()
-        if not self._accepting:
-            return
+    def process(self, wait_s: float = 0.0) -> bool:
+        """Process the next waiting frame, waiting up to ``wait_s`` for one; whether
+        there was one. Never raises."""
+        taken = self.ingest.take(wait_s)
+        if taken is None:
+            return False
         try:
-            tracker, array = parse_stream_key(self.prefix, "raw", key)
-            frame = RAW_DECODER.decode(payload)
-        except (KeyExpressionError, msgspec.DecodeError) as exc:
-            self.metrics.count_unassigned()
-            self._reject(key, FrameRejectedError("malformed", str(exc)))
-            return
-        try:
-            stream = self._streams.get((tracker, array))
-            if stream is not None:
-                with stream.lock:
-                    if not stream.dropped:
-                        stream.counts.received += 1
-                        outcome = stream.pipeline.on_frame(frame, time.monotonic_ns())
-                        self._emit(key, stream, frame, outcome, arrival_ns)
-                        return
-            # A new stream (or one dropped from the table a moment ago)
-            self.metrics.count_unassigned()
-            self._first_frame(key, tracker, array, frame, arrival_ns)
+            self._frame(taken)
         except Exception:  # a bug must not take the theatre's tracking down with it
             self.metrics.internal_errors.inc()
+            key = taken.inbox.key
             if self._log.warning("internal", f"{key}: error while processing a frame"):
                 log.exception("internal error on %s", key)
+        return True
 
-    def _emit(
-        self, key: str, stream: _Stream, frame: RawFrame, outcome: FrameOutcome, arrival_ns: int
-    ) -> None:
-        if outcome.rejected is not None:
-            self._reject(key, outcome.rejected)
+    # -- one frame ------------------------------------------------------------------------
+
+    def _frame(self, taken: Taken) -> None:
+        inbox, counts = taken.inbox, taken.inbox.counts
+        stream: _Stream | None = inbox.stream
+        now_ns = self._clock()
+        if stream is not None and taken.shed:
+            self._publish_alerts(stream, stream.pipeline.on_shed(now_ns, taken.shed))
+        if now_ns - taken.arrival_ns > self._max_age_ns:
+            counts.shed_late += 1
+            if stream is not None:
+                stream.shed_late += 1
+                self._publish_alerts(stream, stream.pipeline.on_shed(now_ns, 1))
             return
+        try:
+            frame = RAW_DECODER.decode(taken.payload)
+        except msgspec.DecodeError as exc:
+            self._refused(counts, "malformed", inbox.key, str(exc))
+            if stream is None:
+                self._discard(inbox)
+            return
+        if stream is None:
+            stream = self._new_stream(inbox)
+        outcome = stream.pipeline.on_frame(
+            frame, taken.arrival_ns, shed=taken.shed + stream.shed_late
+        )
+        if outcome.rejected is not None:
+            rejected = outcome.rejected
+            self._refused(counts, rejected.reason, inbox.key, rejected.detail)
+            if inbox.stream is None:
+                self._discard(inbox)
+            return
+        if inbox.stream is None:  # its first accepted frame makes the stream
+            inbox.stream = stream
+            self._streams[inbox.key] = stream
+            self._events.info("tracking", f"tracking {inbox.tracker}/{inbox.array}")
+        stream.shed_late = 0
         self.metrics.count_dropped(outcome.dropped)
         if outcome.restarted:
             self.metrics.stream_restarts.inc()
-            log.info("%s: stream restarted at seq %d: filters re-initialised", key, frame.seq)
+            self._events.info(
+                "restart",
+                f"{inbox.key}: stream restarted at seq {frame.seq}: filters re-initialised",
+            )
         if outcome.ignored_ids:
             self._log.warning(
                 "unknown_fiducial",
-                f"{key}: ids {outcome.ignored_ids} are not in the array's geometry: ignored",
+                f"{inbox.key}: ids {outcome.ignored_ids} are not in the array's geometry: ignored",
             )
         assert outcome.filtered is not None
-        t_pub_ns = time.time_ns()
-        stream.publish(encode(msgspec.structs.replace(outcome.filtered, t_pub_ns=t_pub_ns)))
-        counts = stream.counts
-        counts.published += 1
-        counts.processing.observe((time.perf_counter_ns() - arrival_ns) * 1e-9)
-        counts.latency.observe((t_pub_ns - frame.t_ns) * 1e-9)
-        self._publish_alerts(stream.pipeline, outcome.alerts)
+        alerts = outcome.alerts
+        if self._clock() - taken.arrival_ns > self._max_age_ns:
+            # The step itself took the frame past its bound: not published (the filter
+            # keeps what it learned from it).
+            counts.shed_late += 1
+            alerts = alerts + stream.pipeline.on_shed(self._clock(), 1)
+        else:
+            t_pub_ns = time.time_ns()
+            stream.publish(encode(msgspec.structs.replace(outcome.filtered, t_pub_ns=t_pub_ns)))
+            counts.published += 1
+            counts.processing.observe((self._clock() - taken.arrival_ns) * 1e-9)
+            counts.latency.observe((t_pub_ns - frame.t_ns) * 1e-9)
+        self._publish_alerts(stream, alerts)
 
-    def _reject(self, key: str, rejected: FrameRejectedError) -> None:
-        self.metrics.frames_rejected.labels(reason=rejected.reason).inc()
-        self._log.warning(rejected.reason, f"{key}: {rejected.detail}")
-
-    def _publish_alerts(self, pipeline: ArrayPipeline, alerts: list[Alert]) -> None:
+    def _new_stream(self, inbox: Inbox) -> _Stream:
+        """The state of a stream about to get its first frame (kept only if accepted)."""
         assert self._bus is not None
+        config, array = self.config, inbox.array
+        geometry = next((a for a in config.arrays if a.name == array), None)
+        pipeline = ArrayPipeline(
+            inbox.tracker,
+            array,
+            config,
+            lambda ids: build_tracker(config, array, ids),
+            fixed_ids=list(geometry.fiducials) if geometry is not None else None,
+            instance=self.instance,
+        )
+        publish = _LazyPublisher(
+            self._bus, stream_key(self.prefix, "filtered", inbox.tracker, array)
+        )
+        return _Stream(pipeline, publish, inbox.counts)
+
+    def _discard(self, inbox: Inbox) -> None:
+        """Forget an inbox whose first frame was refused: garbage holds no place."""
+        if self.ingest.discard(inbox):
+            self.metrics.retire_stream_counts(inbox.counts)
+
+    def _refused(self, counts: StreamCounts, reason: RejectReason, key: str, detail: str) -> None:
+        self.metrics.count_rejected(counts, reason)
+        self._log.warning(reason, f"{key[:200]}: {detail}")
+
+    def _publish_alerts(self, stream: _Stream, alerts: list[Alert]) -> None:
+        assert self._bus is not None
+        pipeline = stream.pipeline
         for alert in alerts:
-            if alert.active:
+            if alert.active and not alert.repeat:
                 self.metrics.alerts.labels(kind=alert.kind).inc()
             where = alert_key(
                 self.prefix, pipeline.tracker_name, pipeline.array_name, alert.fiducial
             )
             self._bus.put(where, encode(alert))
-            log.info(
-                "%s alert %s %s%s: %s",
-                "raised" if alert.active else "cleared",
-                alert.kind,
-                f"{pipeline.tracker_name}/{pipeline.array_name}",
-                "" if alert.fiducial is None else f"/{alert.fiducial}",
-                alert.message,
-            )
-
-    def _first_frame(
-        self, key: str, tracker: str, array: str, frame: RawFrame, arrival_ns: int
-    ) -> None:
-        """A stream is created by its first *accepted* frame, never by garbage."""
-        with self._streams_lock:
-            stream = self._streams.get((tracker, array))
-            if stream is None:
-                if self._bus is None or (
-                    len(self._streams) >= MAX_STREAMS and not self._forget_one_silent()
-                ):
-                    self._reject(key, FrameRejectedError("invalid", "too many streams"))
-                    return
-                config = self.config
-                geometry = next((a for a in config.arrays if a.name == array), None)
-                pipeline = ArrayPipeline(
-                    tracker,
-                    array,
-                    config,
-                    lambda ids: build_tracker(config, array, ids),
-                    fixed_ids=list(geometry.fiducials) if geometry is not None else None,
+            if not alert.repeat:
+                fiducial = "" if alert.fiducial is None else f"/{alert.fiducial}"
+                self._events.info(
+                    "alert",
+                    f"{'raised' if alert.active else 'cleared'} alert {alert.kind} "
+                    f"{pipeline.tracker_name}/{pipeline.array_name}{fiducial}: {alert.message}",
                 )
-                outcome = pipeline.on_frame(frame, time.monotonic_ns())
-                if outcome.rejected is not None:
-                    self._reject(key, outcome.rejected)
-                    return
-                publish = self._bus.publisher(stream_key(self.prefix, "filtered", tracker, array))
-                stream = _Stream(pipeline, publish, self.metrics.stream_counts())
-                with stream.lock:
-                    self._streams[(tracker, array)] = stream
-                    log.info("tracking %s/%s", tracker, array)
-                    self._emit(key, stream, frame, outcome, arrival_ns)
-                return
-        with stream.lock:  # another thread created it meanwhile
-            self._emit(key, stream, frame, stream.pipeline.on_frame(frame, time.monotonic_ns()),
-                       arrival_ns)  # fmt: skip
 
-    def _forget_one_silent(self) -> bool:
-        """Drop the stream silent longest if it has been silent ``FORGET_AFTER_S``,
-        clearing its active alerts; whether one was dropped. (Under ``_streams_lock``.)"""
-        now_ns = time.monotonic_ns()
-        key, stream = min(
-            self._streams.items(), key=lambda item: item[1].pipeline.last_arrival_ns or 0
-        )
-        silent_s = (now_ns - (stream.pipeline.last_arrival_ns or 0)) * 1e-9
-        if silent_s < FORGET_AFTER_S:
-            return False
-        with stream.lock:
-            del self._streams[key]
-            stream.dropped = True
-            self.metrics.retire_stream_counts(stream.counts)
-            alerts = stream.pipeline.forget(f"stream dropped after {silent_s:.0f} s of silence")
-            self._publish_alerts(stream.pipeline, alerts)
-        log.info("forgot %s/%s: silent for %.0f s, making room", *key, silent_s)
-        return True
+    # -- between frames ------------------------------------------------------------------
 
-    # -- the timer ---------------------------------------------------------------------------
-
-    def tick(self) -> None:
-        """Raise ``stale`` where a stream went silent; refresh the gauges. Never raises."""
-        tracked = 0
+    def tick(self, now_ns: int) -> None:
+        """Raise ``stale``, clear ``overload``, repeat alerts, answer queries, drop
+        evicted streams, refresh the gauges. Never raises."""
+        for inbox in self.ingest.evictions():
+            self._guarded_call(partial(self._drop, inbox, now_ns))
+        repeat = now_ns >= self._next_repeat_ns
+        if repeat:
+            self._next_repeat_ns = now_ns + round(self.config.alerts.repeat_s * 1e9)
         for stream in list(self._streams.values()):
-            with stream.lock:  # publish under the lock: a frame's clear must not overtake
-                try:
-                    alerts = stream.pipeline.on_tick(time.monotonic_ns())
-                    tracked += stream.pipeline.live_filters
-                    if alerts and self._accepting:
-                        self._publish_alerts(stream.pipeline, alerts)
-                except Exception:  # as on_raw: one stream's bug must not stop the timer
-                    self.metrics.internal_errors.inc()
-                    if self._log.warning("internal", "error in the stale timer"):
-                        log.exception("internal error in the stale timer")
-        self.metrics.tracked_fiducials.set(tracked)
-        self.metrics.arrays.set(len(self._streams))
+            self._guarded_call(partial(self._tick_stream, stream, now_ns, repeat))
+        self._guarded_call(partial(self._answer_queries, now_ns))
+        if now_ns >= self._next_gauges_ns:
+            self._next_gauges_ns = now_ns + round(GAUGE_PERIOD_S * 1e9)
+            self._refresh_gauges()
+        self._last_tick_ns = now_ns
 
-    # -- the state queryable ------------------------------------------------------------------
+    def _guarded_call(self, work: Callable[[], None]) -> None:
+        try:
+            work()
+        except Exception:  # as for frames: one stream's bug must not stop the timer
+            self.metrics.internal_errors.inc()
+            if self._log.warning("internal", "error in the service's timer"):
+                log.exception("internal error in the service's timer")
+
+    def _tick_stream(self, stream: _Stream, now_ns: int, repeat: bool) -> None:
+        alerts = stream.pipeline.on_tick(now_ns)
+        if repeat:
+            alerts += stream.pipeline.repeats()
+        if alerts:
+            self._publish_alerts(stream, alerts)
+
+    def _drop(self, inbox: Inbox, now_ns: int) -> None:
+        """Drop an evicted stream: clear its alerts, undeclare its publisher."""
+        stream: _Stream | None = inbox.stream
+        self.metrics.retire_stream_counts(inbox.counts)
+        if stream is None:
+            return
+        del self._streams[inbox.key]
+        silent_s = (now_ns - inbox.last_arrival_ns) * 1e-9
+        self._publish_alerts(
+            stream, stream.pipeline.forget(f"stream dropped after {silent_s:.0f} s of silence")
+        )
+        stream.publish.close()
+        self._events.info("forgot", f"forgot {inbox.key}: silent for {silent_s:.0f} s")
+
+    def _answer_queries(self, now_ns: int) -> None:
+        """Answer waiting state queries, at most ``limits.state_replies_per_s``."""
+        assert self._queries is not None
+        rate = self.config.limits.state_replies_per_s
+        elapsed_s = (now_ns - self._last_tick_ns) * 1e-9
+        self._query_tokens = min(max(rate, 1.0), self._query_tokens + rate * elapsed_s)
+        if self._query_tokens >= 1.0:
+            answered = self._queries.answer(self.state_json, int(self._query_tokens))
+            self._query_tokens -= answered
+            if answered:
+                self.metrics.state_replies.inc(answered)
+
+    def _refresh_gauges(self) -> None:
+        streams = list(self._streams.values())
+        self.metrics.tracked_fiducials.set(sum(s.pipeline.live_filters for s in streams))
+        self.metrics.arrays.set(len(streams))
+        self.metrics.open_publishers.set(sum(s.publish.open for s in streams))
+        kinds = Counter(kind for s in streams for kind, _ in s.pipeline.active)
+        self.metrics.set_active_alerts(dict(kinds))
+
+    # -- the state reply ---------------------------------------------------------------
 
     def state(self) -> ServiceState:
-        """What a UI that joins late needs: streams, fiducial status, active alerts."""
-        arrays, active = [], []
-        for stream in list(self._streams.values()):
-            with stream.lock:
-                pipeline = stream.pipeline
-                arrays.append(pipeline.state())
-                active += [
-                    ActiveAlert(tracker=pipeline.tracker_name, array=pipeline.array_name, alert=a)
-                    for a in pipeline.active.values()
-                ]
+        """What a UI that joins late needs: streams, fiducial status, active alerts (at
+        most ``limits.state_max_arrays`` streams, the total beside them)."""
+        streams = list(self._streams.values())
+        listed = streams[: self.config.limits.state_max_arrays]
+        active = [
+            ActiveAlert(tracker=s.pipeline.tracker_name, array=s.pipeline.array_name, alert=a)
+            for s in listed
+            for a in s.pipeline.active.values()
+        ]
         return ServiceState(
             version=__version__,
             instance=self.instance,
-            uptime_s=round(time.monotonic() - self._started_s, 3),
+            uptime_s=round((self._clock() - self._started_ns) * 1e-9, 3),
             config_digest=self.digest,
-            arrays=arrays,
+            arrays=[s.pipeline.state() for s in listed],
             active_alerts=active,
+            arrays_total=len(streams),
         )
 
     def state_json(self) -> bytes:
@@ -285,9 +398,8 @@ def run(service: Service, bus: Bus, stop: threading.Event) -> None:
     service.attach(bus)
     log.info("ready: instance %s, subscribed to %s/raw/**", service.instance, service.prefix)
     try:
-        while not stop.wait(service.tick_period_s):
-            service.tick()
+        service.serve(stop)
     finally:
-        service.stop_accepting()
+        service.ingest.close()
         bus.close()
         log.info("stopped")

@@ -21,10 +21,18 @@ from prometheus_client import CollectorRegistry
 from . import __version__
 from .app import Service, run
 from .config import ConfigError, load_config
+from .ratelimit import RateLimitedLog
 from .telemetry import Metrics, serve
 from .transport import Bus, BusError, add_bus_arguments, settings_from_args
 
 _INSTANCE = re.compile(r"^[A-Za-z0-9_.\-]+$")
+#: Zenoh's own message limit is the payload limit plus this, bytes: room for the key
+#: expression and headers, so that Zenoh drops only what the service would refuse.
+MESSAGE_OVERHEAD_BYTES = 4096
+
+
+class _StoppedWaitingError(Exception):
+    """A signal arrived while the service waited for its router."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -92,7 +100,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.config}: ok (digest {loaded.digest})")
         return 0
 
-    base = loaded.service.zenoh.bus_settings(args.config.parent)
+    limits = loaded.service.limits
+    base = loaded.service.zenoh.bus_settings(
+        args.config.parent, max_message_bytes=limits.max_payload_bytes + MESSAGE_OVERHEAD_BYTES
+    )
     settings = settings_from_args(args, base)
     registry = CollectorRegistry()
     metrics = Metrics(registry)
@@ -107,16 +118,11 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         log.error("cannot serve metrics on %s:%d: %s", loaded.service.metrics.bind, port, exc)
         return 1
-    try:
-        bus = Bus(settings)
-    except BusError as exc:
-        log.error("%s", exc)
-        server.shutdown()
-        return 1
     log.info(
-        "kf-service %s: config %s (digest %s), metrics on http://%s:%d/metrics, zenoh %s%s%s",
-        __version__, args.config, loaded.digest, loaded.service.metrics.bind, bound_port,
-        settings.mode,
+        "kf-service %s: config %s (digest %s), metrics on %s://%s:%d/metrics, zenoh %s%s%s",
+        __version__, args.config, loaded.digest, "http" if tls is None else "https",
+        loaded.service.metrics.bind, bound_port,
+        settings.mode or f"as in {settings.config_file}",
         f" listen {','.join(settings.listen)}" if settings.listen else "",
         f" connect {','.join(settings.connect)}" if settings.connect else "",
     )  # fmt: skip
@@ -129,6 +135,21 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    waiting = RateLimitedLog(log, window_s=10.0)
+
+    def on_wait(error: str) -> None:
+        if stop.is_set():
+            raise _StoppedWaitingError
+        waiting.info("waiting", f"waiting for the router ({error}); trying again every 0.2 s")
+
+    try:
+        bus = Bus(settings, on_wait=on_wait)
+    except BusError as exc:
+        server.shutdown()
+        if isinstance(exc.__cause__, _StoppedWaitingError):
+            return 0
+        log.error("%s", exc)
+        return 1
     try:
         run(Service(loaded, instance, metrics), bus, stop)
     finally:

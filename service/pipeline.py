@@ -1,11 +1,12 @@
 """One (tracker, array) stream: sequence rules, the tracker, and alert state.
 
-``ArrayPipeline.on_frame(frame, arrival_ns)`` decides whether a RawFrame is accepted,
-steps the array's numeric tracker (``service/core``), and returns what happened: the
-FilteredFrame to publish, alert edges, rejection reason, frames dropped, restarts.
-``on_tick(now_ns)`` raises ``stale``. No I/O and no clock of its own: the app passes
-times in and publishes and counts what comes out, so every rule here is unit-tested
-frame by frame.
+``ArrayPipeline.on_frame(frame, arrival_ns, shed)`` decides whether a RawFrame is
+accepted, steps the array's numeric tracker (``service/core``), and returns what
+happened: the FilteredFrame to publish, alert edges, rejection reason, frames dropped,
+restarts. ``on_shed`` hears of frames the service shed (``overload``), ``on_tick(now_ns)``
+raises ``stale`` and clears ``overload``, ``repeats`` gives the active alerts again. No
+I/O and no clock of its own: the app passes times in and publishes and counts what
+comes out, so every rule here is unit-tested frame by frame.
 
 A rejected frame changes nothing, not even the expected seq.
 """
@@ -16,6 +17,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
@@ -91,10 +93,16 @@ class ArrayPipeline:
         config: ServiceConfig,
         make_tracker: TrackerFactory,
         fixed_ids: list[int] | None = None,
+        instance: str = "",
     ) -> None:
         self.tracker_name = tracker_name
         self.array_name = array_name
+        self.instance = instance
         self._alerts_cfg = config.alerts
+        self._overload_clear_ns = round(config.overload.clear_after_s * 1e9)
+        #: Frames shed while ``overload`` is active, and when the last one was (ns).
+        self._shed_run = 0
+        self._last_shed_ns: int | None = None
         self._make_tracker = make_tracker
         #: The configured geometry's ids: then these are the rows, and others are ignored.
         self._fixed_ids = list(fixed_ids) if fixed_ids else None
@@ -119,8 +127,14 @@ class ArrayPipeline:
 
     # -- the frame --------------------------------------------------------------------
 
-    def on_frame(self, frame: RawFrame, arrival_ns: int) -> FrameOutcome:
-        """Accept or reject ``frame``; ``arrival_ns`` is the service's monotonic clock."""
+    def on_frame(self, frame: RawFrame, arrival_ns: int, shed: int = 0) -> FrameOutcome:
+        """Accept or reject ``frame``; ``arrival_ns`` is the service's monotonic clock.
+
+        ``shed``: frames of this stream the service shed since the previous frame it
+        gave here (each already told to ``on_shed``). They are part of any seq gap, but
+        neither dropped (never received) nor absences of the fiducials: the filter
+        simply predicts across them.
+        """
         outcome = FrameOutcome()
         try:
             ids, z_frame, seen_frame, all_seen = check_frame(frame)
@@ -143,6 +157,7 @@ class ArrayPipeline:
             outcome.alerts += self._clear_all(frame, "stream restarted")
             self._reset_stream()
             gap = 0
+        gap = max(gap - shed, 0)  # shed frames were received: not dropped, not absences
         outcome.dropped = gap
         dt_s = (frame.t_ns - self.last_t_ns) * 1e-9 if self.last_seq >= 0 else 1.0
         if self._stale:
@@ -167,16 +182,43 @@ class ArrayPipeline:
         self.last_arrival_ns = arrival_ns
         return outcome
 
-    def on_tick(self, now_ns: int) -> list[Alert]:
-        """Raise ``stale`` if no frame arrived for ``stale_after_s`` (service clock)."""
-        if self._stale or self.last_arrival_ns is None:
+    def on_shed(self, now_ns: int, frames: int) -> list[Alert]:
+        """``frames`` of this stream were shed at ``now_ns``: raises ``overload``."""
+        self._last_shed_ns = now_ns
+        self._shed_run += frames
+        if ("overload", None) in self.active:
             return []
+        message = "frames shed: they came faster than they could be filtered in time"
+        return [self._edge(None, "overload", None, True, float(self._shed_run), message)]
+
+    def on_tick(self, now_ns: int) -> list[Alert]:
+        """Raise ``stale`` if no frame arrived for ``stale_after_s``, and clear ``overload``
+        after ``overload.clear_after_s`` without a shed frame (service clock)."""
+        alerts = []
+        shed_ns = self._last_shed_ns
+        if shed_ns is not None and now_ns - shed_ns >= self._overload_clear_ns:
+            self._last_shed_ns, self._shed_run = None, 0
+            if ("overload", None) in self.active:
+                message = f"no frame shed for {(now_ns - shed_ns) * 1e-9:.1f} s"
+                alerts.append(self._edge(None, "overload", None, False, 0.0, message))
+        if self._stale or self.last_arrival_ns is None:
+            return alerts
         silent_s = (now_ns - self.last_arrival_ns) * 1e-9
         if silent_s < self._alerts_cfg.stale_after_s:
-            return []
+            return alerts
         self._stale = True
         message = f"no frame for {silent_s * 1e3:.0f} ms"
-        return [self._edge(None, "stale", None, True, round(silent_s, 6), message)]
+        alerts.append(self._edge(None, "stale", None, True, round(silent_s, 6), message))
+        return alerts
+
+    def repeats(self) -> list[Alert]:
+        """Every active alert again, marked ``repeat`` (``overload`` with its count now)."""
+        out = []
+        for (kind, _fiducial), alert in self.active.items():
+            if kind == "overload":
+                alert = msgspec.structs.replace(alert, value=float(self._shed_run))
+            out.append(msgspec.structs.replace(alert, repeat=True))
+        return out
 
     def state(self) -> ArrayState:
         """This stream for the service's state reply."""
@@ -291,6 +333,7 @@ class ArrayPipeline:
             severity=SEVERITY[kind],
             value=value,
             message=message,
+            instance=self.instance,
         )
         if active:
             self.active[(kind, fiducial)] = alert
@@ -414,6 +457,7 @@ class ArrayPipeline:
             t_pub_ns=0,
             fiducials=fiducials,
             pose=self._pose(result),
+            instance=self.instance,
         )
 
     def _pose(self, result: TrackResult) -> Pose | None:

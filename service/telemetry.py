@@ -5,10 +5,10 @@ values with ``get_sample_value``), and every label value exists from start-up, s
 dashboard sees zeros rather than gaps. Computed increments go through ``_finite`` so a
 NaN can never poison a counter.
 
-The four families every frame touches (received, published, processing time, age)
-are plain numbers per stream (``FrameCounts``), updated under the stream's own lock and
-summed when Prometheus scrapes: a prometheus-client ``inc`` or ``observe`` takes a lock
-of its own and costs more than the filter's step on a cold cache.
+The families every frame touches (received, shed, published, processing time, age)
+are plain numbers per stream (``StreamCounts``), each written by one thread and summed
+when Prometheus scrapes: a prometheus-client ``inc`` or ``observe`` takes a lock of its
+own and costs more than the filter's step on a cold cache.
 """
 
 from __future__ import annotations
@@ -75,57 +75,98 @@ class Buckets:
         self.sum += other.sum
 
 
-class FrameCounts:
-    """The per-frame metrics of one stream; its owner updates them under one lock."""
+class StreamCounts:
+    """The per-frame counts of one stream (or of the frames that belong to none).
 
-    __slots__ = ("latency", "processing", "published", "received")
+    Each field has one writer: ``received`` and ``shed_replaced`` the ingest (under its
+    lock, on Zenoh's threads), the others the service's worker thread. A scrape reads
+    them as they are: a count read mid-frame is at most one frame behind.
 
-    def __init__(self) -> None:
+    Attributes:
+        tracker, array: the stream's key chunks ("" for the unassigned counts).
+        received: raw samples received.
+        shed_replaced: frames replaced by a newer one before their turn.
+        shed_late: frames found older than ``overload.max_age_ms`` at their turn or
+            after their step.
+        rejected: frames rejected as a whole (``kf_frames_rejected_total`` by reason).
+        published: filtered frames published.
+        processing: arrival in the callback to publish returned, s.
+        latency: ``t_pub_ns − t_ns``, s.
+    """
+
+    __slots__ = (
+        "array", "latency", "processing", "published", "received", "rejected",
+        "shed_late", "shed_replaced", "tracker",
+    )  # fmt: skip
+
+    def __init__(self, tracker: str = "", array: str = "") -> None:
+        self.tracker = tracker
+        self.array = array
         self.received = 0
+        self.shed_replaced = 0
+        self.shed_late = 0
+        self.rejected = 0
         self.published = 0
         self.processing = Buckets()
         self.latency = Buckets()
 
+    @property
+    def shed(self) -> int:
+        """Frames shed, for either reason."""
+        return self.shed_replaced + self.shed_late
+
+    def add(self, other: StreamCounts) -> None:
+        """Add ``other``'s counts to these."""
+        self.received += other.received
+        self.shed_replaced += other.shed_replaced
+        self.shed_late += other.shed_late
+        self.rejected += other.rejected
+        self.published += other.published
+        self.processing.add(other.processing)
+        self.latency.add(other.latency)
+
 
 class _FrameCollector:
-    """Sums every stream's ``FrameCounts`` into the four per-frame families."""
+    """Sums every stream's ``StreamCounts`` into the per-frame families, and lists the
+    live streams' own series."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         #: What the streams dropped so far had counted (counters never go down).
-        self._retired = FrameCounts()
-        self._all: list[FrameCounts] = [self._retired]
+        self._retired = StreamCounts()
+        self._streams: dict[int, StreamCounts] = {}
+        self._all: dict[int, StreamCounts] = {id(self._retired): self._retired}
 
-    def add(self) -> FrameCounts:
-        """New counts, summed from now on."""
-        counts = FrameCounts()
+    def add(self, counts: StreamCounts, *, stream: bool) -> StreamCounts:
+        """Sum ``counts`` from now on (and list them per stream if ``stream``)."""
         with self._lock:
-            self._all.append(counts)
+            self._all[id(counts)] = counts
+            if stream:
+                self._streams[id(counts)] = counts
         return counts
 
-    def retire(self, counts: FrameCounts) -> None:
+    def retire(self, counts: StreamCounts) -> None:
         """Fold the counts of a stream that is gone into one total (its owner no longer
-        updates them), so that a stream of new names cannot grow the list forever."""
+        updates them), so that a stream of new names cannot grow the tables forever."""
         with self._lock:
-            self._all.remove(counts)
-            retired = self._retired
-            retired.received += counts.received
-            retired.published += counts.published
-            retired.processing.add(counts.processing)
-            retired.latency.add(counts.latency)
+            if self._all.pop(id(counts), None) is None:
+                return
+            self._streams.pop(id(counts), None)
+            self._retired.add(counts)
 
     def describe(self) -> list[Metric]:
         """The families' names, so that the registry refuses a second of any of them."""
-        return list(self._families([]))
+        return list(self._families([], []))
 
     def collect(self) -> Iterator[Metric]:
-        """The four families, summed over every stream's counts now."""
+        """The families, summed over every stream's counts now."""
         with self._lock:
-            every = list(self._all)
-        return self._families(every)
+            every = list(self._all.values())
+            streams = list(self._streams.values())
+        return self._families(every, streams)
 
     @staticmethod
-    def _families(every: list[FrameCounts]) -> Iterator[Metric]:
+    def _families(every: list[StreamCounts], streams: list[StreamCounts]) -> Iterator[Metric]:
         yield CounterMetricFamily(
             "kf_frames_received",
             "Raw frames received, accepted or not",
@@ -136,6 +177,22 @@ class _FrameCollector:
             "Filtered frames published",
             value=sum(c.published for c in every),
         )
+        yield CounterMetricFamily(
+            "kf_frames_shed",
+            "Raw frames shed to keep published frames within overload.max_age_ms",
+            value=sum(c.shed for c in every),
+        )
+        for name, documentation, value in (
+            ("received", "Raw frames received, per stream tracked now", _received),
+            ("published", "Filtered frames published, per stream tracked now", _published),
+            ("shed", "Raw frames shed, per stream tracked now", _shed),
+        ):
+            family = CounterMetricFamily(
+                f"kf_stream_frames_{name}", documentation, labels=["tracker", "array"]
+            )
+            for c in streams:
+                family.add_metric([c.tracker, c.array], value(c))
+            yield family
         yield _histogram(
             "kf_processing_seconds",
             "In-service time from sample arrival in the callback to publish returned",
@@ -146,6 +203,18 @@ class _FrameCollector:
             "Frame age at publish, t_pub_ns - t_ns (needs synchronised clocks)",
             [c.latency for c in every],
         )
+
+
+def _received(c: StreamCounts) -> float:
+    return float(c.received)
+
+
+def _published(c: StreamCounts) -> float:
+    return float(c.published)
+
+
+def _shed(c: StreamCounts) -> float:
+    return float(c.shed)
 
 
 #: prometheus-client's own formatting of a bucket bound (untyped there), so that the
@@ -172,9 +241,9 @@ class Metrics:
         self.registry = registry
         self._frames = _FrameCollector()
         registry.register(self._frames)
-        #: Frames that belong to no stream yet (malformed, or a stream's first).
-        self.unassigned = self._frames.add()
-        self._unassigned_lock = threading.Lock()
+        #: Frames that belong to no stream (malformed keys, a full table, oversize
+        #: payloads before their stream exists); written under the ingest's lock.
+        self.unassigned = self._frames.add(StreamCounts(), stream=False)
         self.frames_rejected = Counter(
             "kf_frames_rejected",
             "Raw frames rejected as a whole, by reason",
@@ -194,6 +263,9 @@ class Metrics:
         self.alerts = Counter(
             "kf_alerts", "Alerts raised (not cleared), by kind", ["kind"], registry=registry
         )
+        self.active_alerts = Gauge(
+            "kf_active_alerts", "Alerts active now, by kind", ["kind"], registry=registry
+        )
         self.internal_errors = Counter(
             "kf_internal_errors",
             "Frames whose processing failed inside the service (a bug: please report)",
@@ -203,28 +275,40 @@ class Metrics:
             "kf_tracked_fiducials", "Fiducials with a live filter", registry=registry
         )
         self.arrays = Gauge("kf_arrays", "(tracker, array) streams tracked", registry=registry)
+        self.open_publishers = Gauge(
+            "kf_open_publishers", "Zenoh publishers held open (one per stream)", registry=registry
+        )
+        self.state_replies = Counter(
+            "kf_state_replies", "State queries answered", registry=registry
+        )
         for reason in REJECT_REASONS:
             self.frames_rejected.labels(reason=reason)
         for kind in ALERT_KINDS:
             self.alerts.labels(kind=kind)
+            self.active_alerts.labels(kind=kind)
 
-    def stream_counts(self) -> FrameCounts:
-        """The per-frame counts of a new stream (its owner's lock guards them)."""
-        return self._frames.add()
+    def stream_counts(self, tracker: str = "", array: str = "") -> StreamCounts:
+        """The per-frame counts of a new stream, listed under its labels."""
+        return self._frames.add(StreamCounts(tracker, array), stream=True)
 
-    def retire_stream_counts(self, counts: FrameCounts) -> None:
-        """A stream was dropped: keep what it counted, stop summing it separately."""
+    def retire_stream_counts(self, counts: StreamCounts) -> None:
+        """A stream was dropped: keep what it counted, stop listing it."""
         self._frames.retire(counts)
 
-    def count_unassigned(self) -> None:
-        """Count a received frame that belongs to no stream (yet)."""
-        with self._unassigned_lock:
-            self.unassigned.received += 1
+    def count_rejected(self, counts: StreamCounts, reason: str) -> None:
+        """One frame of ``counts``' stream rejected for ``reason``."""
+        counts.rejected += 1
+        self.frames_rejected.labels(reason=reason).inc()
 
     def count_dropped(self, frames: int) -> None:
         """Add ``frames`` inferred from a seq gap."""
         if frames > 0:
             self.frames_dropped.inc(frames)
+
+    def set_active_alerts(self, by_kind: dict[str, int]) -> None:
+        """The gauge of active alerts: ``by_kind`` counts (kinds absent are 0)."""
+        for kind in ALERT_KINDS:
+            self.active_alerts.labels(kind=kind).set(by_kind.get(kind, 0))
 
 
 def serve(

@@ -158,6 +158,9 @@ class ServiceState(msgspec.Struct, frozen=True):
     arrays: list[ArrayState]
     active_alerts: list[ActiveAlert]
     v: int = PROTOCOL_VERSION
+    #: Streams tracked, of which ``arrays`` lists at most ``limits.state_max_arrays``
+    #: (added in v1; 0 from older services, whose lists were complete).
+    arrays_total: int = 0
 
 
 # -- codecs, built once ------------------------------------------------------------------

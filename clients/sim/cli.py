@@ -28,6 +28,7 @@ from collections.abc import Callable, Sequence
 from kf_service.transport import Bus, BusError, add_bus_arguments, settings_from_args
 from kf_service.wire import DEFAULT_PREFIX
 
+from .lockstep import Lockstep
 from .publish import PaceReport, StopFlag, pace, scenario_messages, scenario_publishers
 from .scenarios import NAMES, Scenario, generator
 
@@ -91,6 +92,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         metavar="F",
         help="run the clock F times faster; 0 = as fast as possible (default: 1)",
+    )
+    parser.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="publish each raw frame only once the service answered the array's previous"
+        " one: every frame filtered, in order, whatever the load (validation runs and"
+        " bit-exact replays; the service otherwise sheds frames a newer one overtakes)",
     )
     parser.add_argument(
         "--replay",
@@ -172,6 +180,10 @@ def simulate(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
     names = [f"array{i}" for i in range(args.arrays)]
     with Bus(settings_from_args(args)) as bus:
         publishers = scenario_publishers(bus, args.prefix, args.tracker, names, truth=args.truth)
+        lockstep = Lockstep(bus, args.prefix) if args.lockstep else None
+        if lockstep is not None:
+            for i, name in enumerate(names):
+                publishers[2 * i] = lockstep.wrap(args.tracker, name, publishers[2 * i])
         t0_ns = time.time_ns()
         messages = scenario_messages(scenarios, t0_ns, truth=args.truth)
         report = pace(messages, publishers, speed=args.speed, should_stop=stop)
@@ -179,9 +191,11 @@ def simulate(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
     per_array = ", ".join(f"{name} {count}" for name, count in zip(names, sent, strict=True))
     truth = " (and as many truth frames)" if args.truth else ""
     how = "stopped by signal" if report.stopped else "done"
+    unanswered = "" if lockstep is None else f"; in lockstep, unanswered {lockstep.unanswered}"
     print(
         f"kf-sim: {how}: {args.scenario} on {args.prefix}/raw/{args.tracker}/*: frames sent"
-        f" per array: {per_array}{truth}; {rate_line(report, args.rate, args.speed)}",
+        f" per array: {per_array}{truth}; {rate_line(report, args.rate, args.speed)}"
+        f"{unanswered}",
         file=sys.stderr,
     )
     return 0

@@ -4,9 +4,11 @@ Rows of ``frames(stream, tracker, array, seq, t_ns, recv_ns, payload)`` are sent
 ``t_ns``, then ``seq`` order (ties: raw before truth, then recording order), each
 payload byte for byte as it was received, on ``{prefix}/{stream}/{tracker}/{array}``.
 The original seq and t_ns travel inside the payload, so a fresh kf-service fed the
-replay reproduces its filtered output. Pace: the recorded ``t_ns`` differences divided
-by ``--speed`` (0: as fast as possible). The database is opened read-only and rows are
-streamed from the cursor, so memory stays flat on long recordings.
+replay in ``--lockstep`` reproduces its filtered output (without it, the service may
+shed frames that a fast replay makes overtake each other). Pace: the recorded ``t_ns``
+differences divided by ``--speed`` (0: as fast as possible). The database is opened
+read-only and rows are streamed from the cursor, so memory stays flat on long
+recordings.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 from kf_service.transport import Bus, settings_from_args
 from kf_service.wire import stream_key
 
+from .lockstep import Lockstep
 from .publish import Message, pace
 
 
@@ -95,10 +98,15 @@ def run_replay(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
             return 2
         channels = {key: i for i, key in enumerate(keys)}
         with Bus(settings_from_args(args)) as bus:
-            publishers = {
+            publishers: dict[int, Callable[[bytes], None]] = {
                 i: bus.publisher(stream_key(args.prefix, *key), drop_when_congested=False)
                 for key, i in channels.items()
             }
+            lockstep = Lockstep(bus, args.prefix) if args.lockstep else None
+            if lockstep is not None:
+                for (stream, tracker, array), i in channels.items():
+                    if stream == "raw":
+                        publishers[i] = lockstep.wrap(tracker, array, publishers[i])
             messages = recorded_messages(conn, streams, channels)
             report = pace(messages, publishers, speed=args.speed, should_stop=stop)
     finally:
@@ -112,9 +120,10 @@ def run_replay(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
         else "n/a"
     )
     how = "stopped by signal" if report.stopped else "done"
+    unanswered = "" if lockstep is None else f"; in lockstep, unanswered {lockstep.unanswered}"
     print(
         f"kf-sim: {how}: replayed {path}: {counts}; {report.last_offset_s:.3f} s of recording"
-        f" in {report.elapsed_s:.3f} s ({pace_text})",
+        f" in {report.elapsed_s:.3f} s ({pace_text}){unanswered}",
         file=sys.stderr,
     )
     return 0

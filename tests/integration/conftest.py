@@ -72,6 +72,16 @@ class RunningService:
                 self.proc.wait(timeout=timeout_s)
         return int(self.proc.returncode)
 
+    def handled(self) -> float:
+        """Raw frames the service is done with (published, rejected or shed), one scrape."""
+        done = 0.0
+        for line in self.metrics().splitlines():
+            name = line.split("{", 1)[0].split(" ", 1)[0]
+            if name in ("kf_frames_published_total", "kf_frames_shed_total",
+                        "kf_frames_rejected_total"):  # fmt: skip
+                done += float(line.split()[-1])
+        return done
+
     def log(self) -> str:
         """Everything the daemon wrote to stderr so far."""
         return self.stderr_path.read_text() if self.stderr_path.exists() else ""
@@ -89,6 +99,27 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float, period_s: float 
             return True
         time.sleep(period_s)
     return predicate()
+
+
+def send_in_lockstep(
+    put: Callable[[bytes], None],
+    payloads: list[bytes],
+    progress: Callable[[], float],
+    timeout_s: float = 5.0,
+) -> None:
+    """Put each payload only once the service is done with the one before.
+
+    ``progress()`` counts what the service has done so far (filtered frames heard, or
+    ``RunningService.handled``). The service keeps only the newest waiting frame of an
+    array (a frame overtaken is shed, docs/protocol.md), so a test that checks the
+    answer to every frame must not send the next before the last was taken.
+    """
+    for payload in payloads:
+        before = progress()
+        put(payload)
+        assert wait_until(lambda: progress() > before, timeout_s, period_s=0.0005), (
+            f"no answer within {timeout_s} s"
+        )
 
 
 def start_service(tmp_path: Path, yaml_text: str = "", *extra_args: str) -> RunningService:

@@ -123,7 +123,8 @@ def test_paper_run_through_the_real_daemon(
 
         sim = subprocess.run(
             [*command("kf-sim"), "--scenario", "paper", "--truth", "--seed", str(seed),
-             "--speed", "1", "--connect", service.endpoint, "--connect", recorder_endpoint],
+             "--speed", "1", "--lockstep", "--connect", service.endpoint,
+             "--connect", recorder_endpoint],
             capture_output=True, text=True, timeout=30,
         )  # fmt: skip
         assert sim.returncode == 0, sim.stderr

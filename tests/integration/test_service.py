@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import threading
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from kf_service.wire import (
     stream_key,
 )
 
-from .conftest import RunningService, command, wait_until
+from .conftest import RunningService, command, send_in_lockstep, wait_until
 
 PERIOD_NS = 5_000_000
 
@@ -48,6 +49,11 @@ class Listener:
         with self.lock:
             self.alerts.append((key, ALERT_DECODER.decode(payload)))
 
+    def edges(self) -> list[tuple[str, Alert]]:
+        """The alerts heard that are edges (not repetitions of an active alert)."""
+        with self.lock:
+            return [(key, a) for key, a in self.alerts if not a.repeat]
+
     def close(self) -> None:
         self.bus.close()
 
@@ -64,10 +70,8 @@ def test_filtered_output_equals_the_core(kf_service: RunningService) -> None:
     zs = truth + rng.normal(scale=0.15, size=(200, 3, 3))
     put = listener.bus.publisher(stream_key("kf", "raw", "cam", "tibia"), drop_when_congested=False)
     t0 = time.time_ns()
-    for k in range(200):
-        put(raw(k, t0, {i + 1: tuple(zs[k, i].tolist()) for i in range(3)}))
-        time.sleep(0.001)
-    assert wait_until(lambda: len(listener.filtered) == 200, timeout_s=10.0)
+    frames = [raw(k, t0, {i + 1: tuple(zs[k, i].tolist()) for i in range(3)}) for k in range(200)]
+    send_in_lockstep(put, frames, lambda: len(listener.filtered))
     reference = build_tracker(ServiceConfig(), "tibia", [1, 2, 3])
     for k, out in enumerate(listener.filtered):
         assert out.seq == k and out.t_ns == t0 + k * PERIOD_NS and out.t_pub_ns > 0
@@ -101,9 +105,8 @@ def test_each_rejection_reason_is_counted(kf_service: RunningService) -> None:
         (good, raw(3, t0, one)),  # accepted
     ]
     for key, payload in sends:
-        listener.bus.put(key, payload)
-        time.sleep(0.01)
-    assert wait_until(lambda: kf_service.sample("kf_frames_received_total") == len(sends), 5.0)
+        send_in_lockstep(partial(listener.bus.put, key), [payload], kf_service.handled)
+    assert kf_service.sample("kf_frames_received_total") == len(sends)
     assert kf_service.sample("kf_frames_rejected_total", 'reason="malformed"') == 5
     assert kf_service.sample("kf_frames_rejected_total", 'reason="invalid"') == 2
     assert kf_service.sample("kf_frames_rejected_total", 'reason="duplicate"') == 1
@@ -120,16 +123,16 @@ def test_missing_lost_and_stale_alerts_raise_and_clear(kf_service: RunningServic
     t0 = time.time_ns()
     both = {1: (0.0, 0.0, 1000.0), 2: (30.0, 0.0, 1000.0)}
     gone: dict[int, tuple[float, float, float] | None] = {1: (0.0, 0.0, 1000.0), 2: None}
-    for k in range(60):  # fiducial 2 absent on frames 10..54 (45 frames)
-        put(raw(k, t0, gone if 10 <= k < 55 else both))
-        time.sleep(0.004)  # faster than stale_after_s, so no stale during the stream
-    assert wait_until(lambda: len(listener.filtered) == 60, timeout_s=10.0)
+    # fiducial 2 absent on frames 10..54 (45 frames); sent faster than stale_after_s, so
+    # no stale during the stream
+    frames = [raw(k, t0, gone if 10 <= k < 55 else both) for k in range(60)]
+    send_in_lockstep(put, frames, lambda: len(listener.filtered))
     # then silence: stale must come from the service's timer
-    assert wait_until(lambda: any(a.kind == "stale" for _, a in listener.alerts), 2.0)
+    assert wait_until(lambda: any(a.kind == "stale" for _, a in listener.edges()), 2.0)
     put(raw(60, t0, both))
     assert wait_until(lambda: len(listener.filtered) == 61, timeout_s=5.0)
-    assert wait_until(lambda: len(listener.alerts) == 6, timeout_s=5.0)
-    seen = [(key, a.seq, a.kind, a.active) for key, a in listener.alerts]
+    assert wait_until(lambda: len(listener.edges()) == 6, timeout_s=5.0)
+    seen = [(key, a.seq, a.kind, a.active) for key, a in listener.edges()]
     assert seen == [
         ("kf/alerts/cam/probe/2", 11, "missing", True),
         ("kf/alerts/cam/probe/2", 50, "lost", True),
@@ -151,10 +154,9 @@ def test_state_queryable_lists_arrays_and_active_alerts(kf_service: RunningServi
     put = listener.bus.publisher(stream_key("kf", "raw", "cam", "femur"), drop_when_congested=False)
     t0 = time.time_ns()
     gone: dict[int, tuple[float, float, float] | None] = {1: (0.0, 0.0, 1000.0), 2: None}
-    put(raw(0, t0, {1: (0.0, 0.0, 1000.0), 2: (30.0, 0.0, 1000.0)}))
-    for k in range(1, 4):
-        put(raw(k, t0, gone))
-    assert wait_until(lambda: len(listener.filtered) == 4, timeout_s=5.0)
+    frames = [raw(0, t0, {1: (0.0, 0.0, 1000.0), 2: (30.0, 0.0, 1000.0)})]
+    frames += [raw(k, t0, gone) for k in range(1, 4)]
+    send_in_lockstep(put, frames, lambda: len(listener.filtered))
     replies = listener.bus.query(f"kf/service/{kf_service.instance}/state")
     assert len(replies) == 1
     state = STATE_DECODER.decode(replies[0])

@@ -105,26 +105,31 @@ def test_hostile_stream_is_counted_and_never_crashes(kf_service: RunningService)
             lambda: kf_service.sample("kf_frames_received_total") == len(payloads), 30.0
         ), kf_service.log()[-2000:]
 
-        def processed() -> tuple[float, float]:
+        def processed() -> tuple[float, float, float]:
             rejected = sum(
                 kf_service.sample("kf_frames_rejected_total", f'reason="{reason}"')
                 for reason in ("malformed", "invalid", "duplicate", "out_of_order")
             )
-            return rejected, kf_service.sample("kf_frames_published_total")
+            published = kf_service.sample("kf_frames_published_total")
+            return rejected, published, kf_service.sample("kf_frames_shed_total")
 
         # received is counted on arrival; wait until the last frames are through too
         assert wait_until(lambda: sum(processed()) == len(payloads), 10.0)
-        rejected, published_count = processed()
+        rejected, published_count, shed = processed()
         received = kf_service.sample("kf_frames_received_total")
         # The service publishes with congestion control DROP (a late pose is useless),
         # so a burst of 10,000 may lose a few on the way to this subscriber.
         wait_until(lambda: len(published) == published_count, 10.0)
     assert kf_service.proc.poll() is None, "the daemon died"
     assert kf_service.sample("kf_internal_errors_total") == 0
-    assert received == len(payloads) == rejected + published_count
-    assert published_count > 0.3 * len(payloads)  # the good frames went through
+    # Every payload is accounted for once. Sent as fast as the test can, most frames of
+    # a stream are overtaken by the next before their turn and shed (the newest wins);
+    # a payload on a key of the wrong depth is refused before any stream has it.
+    assert received == len(payloads) == rejected + published_count + shed
+    bad_keys = sum(key.count("/") != 3 for key, _ in payloads)
+    assert rejected >= bad_keys > 0.05 * len(payloads)
+    assert published_count > 0  # the good frames still go through
     assert len(published) > 0.9 * published_count
-    assert rejected > 0.3 * len(payloads)
     for payload in published:
         frame = FILTERED_DECODER.decode(payload)
         for fid in frame.fiducials:

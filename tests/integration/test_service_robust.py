@@ -31,15 +31,12 @@ from kf_service.wire import (
     stream_key,
 )
 
-from .conftest import RunningService, wait_until
+from .conftest import RunningService, send_in_lockstep, wait_until
 
 pytestmark = pytest.mark.integration
 
 PERIOD_NS = 5_000_000
 TRACKER, ARRAY = "cam", "tool"
-#: The publisher sleeps this long every PACE_EVERY frames: about 1 ms per frame on
-#: average, slow enough for a loaded 2-core machine to keep up, fast enough for ~4 s.
-PACE_EVERY, PACE_S = 4, 0.004
 #: Frames of every stream that must reach the listener (the daemon's filtered
 #: publisher drops rather than blocks when the link is congested).
 MIN_RECEIVED = 0.9
@@ -73,9 +70,9 @@ class Collected:
             self.alerts.append((key, alert))
 
     def edges(self, kind: str) -> list[tuple[str, Alert]]:
-        """The ``kind`` alerts (raises and clears) in arrival order."""
+        """The ``kind`` alerts (raises and clears, not repeats) in arrival order."""
         with self.lock:
-            return [(key, a) for key, a in self.alerts if a.kind == kind]
+            return [(key, a) for key, a in self.alerts if a.kind == kind and not a.repeat]
 
 
 def raw_frame(scenario: Scenario, k: int, t0_ns: int) -> bytes:
@@ -100,10 +97,11 @@ def replay(service: RunningService, scenario: Scenario) -> Collected:
         put = bus.publisher(stream_key("kf", "raw", TRACKER, ARRAY), drop_when_congested=False)
         n_frames = scenario.raw_mm.shape[0]
         t0_ns = time.time_ns()
-        for k in range(n_frames):
-            put(raw_frame(scenario, k, t0_ns))
-            if k % PACE_EVERY == PACE_EVERY - 1:
-                time.sleep(PACE_S)
+        # One at a time (the service sheds a frame that a newer one of its array
+        # overtakes): every frame of the scenario is filtered, as a tracker at 200 fps
+        # on an idle host would have it.
+        frames = [raw_frame(scenario, k, t0_ns) for k in range(n_frames)]
+        send_in_lockstep(put, frames, service.handled)
         published = wait_until(
             lambda: service.sample("kf_frames_published_total") >= n_frames, timeout_s=15.0
         )

@@ -6,7 +6,7 @@ import time
 
 from kf_service.wire import FILTERED_DECODER, RawFiducial, RawFrame, encode, stream_key
 
-from .conftest import RunningService, wait_until
+from .conftest import RunningService, send_in_lockstep
 
 
 def test_frames_in_equal_frames_out(kf_service: RunningService) -> None:
@@ -18,12 +18,13 @@ def test_frames_in_equal_frames_out(kf_service: RunningService) -> None:
         put = bus.publisher(stream_key("kf", "raw", "t", "a"), drop_when_congested=False)
         time.sleep(0.3)  # let the subscription reach the daemon
         t0 = time.time_ns()
-        for seq in range(50):
-            frame = RawFrame(seq=seq, t_ns=t0 + seq * 5_000_000,
-                             fiducials=[RawFiducial(1, (1.0, 2.0, 3.0))])  # fmt: skip
-            put(encode(frame))
-            time.sleep(0.002)  # the service publishes with DROP: do not flood it
-        assert wait_until(lambda: len(received) == 50, timeout_s=5.0)
+        frames = [
+            encode(RawFrame(seq=seq, t_ns=t0 + seq * 5_000_000,
+                            fiducials=[RawFiducial(1, (1.0, 2.0, 3.0))]))
+            for seq in range(50)
+        ]  # fmt: skip
+        # One at a time: a frame overtaken by a newer one of its array is shed.
+        send_in_lockstep(put, frames, lambda: len(received))
     frames = [FILTERED_DECODER.decode(p) for p in received]
     assert [f.seq for f in frames] == list(range(50))
     assert frames[0].fiducials[0].status == "init"

@@ -1,7 +1,8 @@
 """The stream table stays open to new arrays, and the stale timer survives a bug.
 
 In-process ``Service`` on a real Zenoh session on loopback (scouting off); raw frames
-go straight into its callback, and a second session watches what it publishes.
+go straight into its ingest and the test takes the worker's turns, and a second
+session watches what it publishes.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from pathlib import Path
 import pytest
 from prometheus_client import CollectorRegistry
 
-from kf_service import app
 from kf_service.app import Service
 from kf_service.config import load_config
 from kf_service.telemetry import Metrics
@@ -33,7 +33,9 @@ def _frame(seq: int) -> bytes:
 @pytest.fixture
 def service_on_bus(tmp_path: Path) -> Iterator[tuple[Service, Bus, Bus]]:
     path = tmp_path / "kf.yaml"
-    path.write_text("alerts:\n  stale_after_s: 0.05\n")
+    path.write_text(
+        "alerts:\n  stale_after_s: 0.05\nlimits:\n  max_streams: 2\n  forget_after_s: 0.6\n"
+    )
     registry = CollectorRegistry()
     service = Service(load_config(path), "streams", Metrics(registry))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -42,16 +44,21 @@ def service_on_bus(tmp_path: Path) -> Iterator[tuple[Service, Bus, Bus]]:
     watcher = Bus(BusSettings(connect=(endpoint,), multicast_scouting=False))
     yield service, bus, watcher
     watcher.close()
-    service.stop_accepting()
+    service.ingest.close()
     bus.close()
 
 
+def offer(service: Service, array: str, seq: int) -> None:
+    """One raw frame of ``t/array`` through the ingest and the worker's turn."""
+    service.ingest.offer(stream_key("kf", "raw", "t", array), _frame(seq))
+    while service.process():
+        pass
+
+
 def test_a_full_table_makes_room_by_dropping_the_stream_silent_longest(
-    service_on_bus: tuple[Service, Bus, Bus], monkeypatch: pytest.MonkeyPatch
+    service_on_bus: tuple[Service, Bus, Bus],
 ) -> None:
     service, service_bus, watcher = service_on_bus
-    monkeypatch.setattr(app, "MAX_STREAMS", 2)
-    monkeypatch.setattr(app, "FORGET_AFTER_S", 0.6)
     alerts: list[Alert] = []
     lock = threading.Lock()
 
@@ -66,12 +73,12 @@ def test_a_full_table_makes_room_by_dropping_the_stream_silent_longest(
     assert wait_until(lambda: probe.matching_status.matching, timeout_s=5.0)  # type: ignore[attr-defined]
     probe.undeclare()  # type: ignore[no-untyped-call]
 
-    service.on_raw(stream_key("kf", "raw", "t", "old"), _frame(0))
-    service.on_raw(stream_key("kf", "raw", "t", "busy"), _frame(0))
+    offer(service, "old", 0)
+    offer(service, "busy", 0)
     time.sleep(0.1)
-    service.tick()  # "old" and "busy" are stale now
+    service.tick(time.monotonic_ns())  # "old" and "busy" are stale now
     # A third array while both are recent: no room, refused.
-    service.on_raw(stream_key("kf", "raw", "t", "new"), _frame(0))
+    offer(service, "new", 0)
     registry = service.metrics.registry
 
     def rejected() -> float | None:
@@ -79,9 +86,10 @@ def test_a_full_table_makes_room_by_dropping_the_stream_silent_longest(
 
     assert rejected() == 1.0
     time.sleep(0.6)
-    service.on_raw(stream_key("kf", "raw", "t", "busy"), _frame(1))  # "busy" speaks again
-    service.on_raw(stream_key("kf", "raw", "t", "new"), _frame(1))  # "old" makes room
-    assert set(service._streams) == {("t", "busy"), ("t", "new")}
+    offer(service, "busy", 1)  # "busy" speaks again
+    offer(service, "new", 1)  # "old" makes room
+    service.tick(time.monotonic_ns())  # the worker drops "old" between frames
+    assert {a.array for a in service.state().arrays} == {"busy", "new"}
     assert rejected() == 1.0
 
     def cleared_old() -> bool:
@@ -90,9 +98,16 @@ def test_a_full_table_makes_room_by_dropping_the_stream_silent_longest(
                        for a in alerts)  # fmt: skip
 
     assert wait_until(cleared_old, timeout_s=3.0), alerts
-    # What the dropped stream counted stays in the counters.
+    # What the dropped stream counted stays in the counters; its own series went.
     assert registry.get_sample_value("kf_frames_received_total") == 5.0
     assert registry.get_sample_value("kf_frames_published_total") == 4.0
+    labels = {"tracker": "t", "array": "old"}
+    assert registry.get_sample_value("kf_stream_frames_received_total", labels) is None
+    labels = {"tracker": "t", "array": "new"}
+    assert registry.get_sample_value("kf_stream_frames_received_total", labels) == 1.0
+    # And its publisher was undeclared: one per stream left.
+    service.tick(time.monotonic_ns() + 10**9)  # past the gauges' period
+    assert registry.get_sample_value("kf_open_publishers") == 2.0
 
 
 def test_an_error_in_one_stream_does_not_stop_the_timer(
@@ -100,15 +115,15 @@ def test_an_error_in_one_stream_does_not_stop_the_timer(
 ) -> None:
     service, _bus, _watcher = service_on_bus
     for name in ("a", "b"):
-        service.on_raw(stream_key("kf", "raw", "t", name), _frame(0))
-    broken = service._streams[("t", "a")].pipeline
+        offer(service, name, 0)
+    broken = service._streams["kf/raw/t/a"].pipeline
 
     def fails(_now_ns: int) -> list[Alert]:
         raise RuntimeError("a bug")
 
     monkeypatch.setattr(broken, "on_tick", fails)
     time.sleep(0.1)
-    service.tick()  # must not raise
+    service.tick(time.monotonic_ns())  # must not raise
     assert service.metrics.registry.get_sample_value("kf_internal_errors_total") == 1.0
     # The other stream was still checked: it is stale.
-    assert ("stale", None) in service._streams[("t", "b")].pipeline.active
+    assert ("stale", None) in service._streams["kf/raw/t/b"].pipeline.active

@@ -154,7 +154,8 @@ def test_open_recording_is_read_only(tmp_path: Path) -> None:
 
 
 def _without_publish_time(payload: bytes) -> FilteredFrame:
-    return msgspec.structs.replace(FILTERED_DECODER.decode(payload), t_pub_ns=0)
+    """The frame without what differs between two services (publish time, instance)."""
+    return msgspec.structs.replace(FILTERED_DECODER.decode(payload), t_pub_ns=0, instance="")
 
 
 def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
@@ -170,13 +171,14 @@ def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
         done = subprocess.run(
             [*command("kf-sim"), "--connect", first.endpoint, "--connect", raw.endpoint,
              "--scenario", "dropout", "--duration", "3", "--speed", "4", "--seed", "4",
-             "--tracker", "rec"],
+             "--tracker", "rec", "--lockstep"],
             capture_output=True, text=True, timeout=30,
         )  # fmt: skip
         assert done.returncode == 0, done.stderr
         sent = int(first.sample("kf_frames_received_total"))
         assert raw.heard.count() == sent
-        # The service's publisher may drop a few answers on a starved machine.
+        # In lockstep every frame is answered; the service's publisher may still drop a
+        # few answers on a starved machine.
         wait_until(lambda: filtered.count() == sent, timeout_s=5.0)
         assert filtered.count() >= 0.9 * sent
         original = filtered.messages[:]
@@ -198,7 +200,7 @@ def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
         client.subscribe("kf/filtered/rec/**", heard.on_message)
         done = subprocess.run(
             [*command("kf-sim"), "--connect", second.endpoint, "--replay", str(db),
-             "--speed", "0"],
+             "--speed", "0", "--lockstep"],
             capture_output=True, text=True, timeout=30,
         )  # fmt: skip
         assert done.returncode == 0, done.stderr

@@ -247,3 +247,54 @@ def test_an_array_with_geometry_keeps_its_rows_and_ignores_stray_ids() -> None:
     assert outcome.ignored_ids == [77] and outcome.filtered is not None
     assert [f.id for f in outcome.filtered.fiducials] == [1, 2, 3]
     assert {f.status for f in outcome.filtered.fiducials[:2]} == {"tracking"}
+
+
+def test_overload_is_raised_by_shedding_and_cleared_after_a_quiet_second() -> None:
+    pipeline = make_pipeline()
+    feed(pipeline, [frame(0), frame(1)])
+    raised = pipeline.on_shed(10 * PERIOD_NS, 3)
+    assert [(a.kind, a.active, a.fiducial, a.severity, a.value) for a in raised] == [
+        ("overload", True, None, "warning", 3.0)
+    ]
+    assert pipeline.on_shed(11 * PERIOD_NS, 2) == []  # already active: no second edge
+    assert pipeline.repeats()[0].value == 5.0  # its repetition says how many so far
+    second_ns = round(ServiceConfig().overload.clear_after_s * 1e9)
+    early = pipeline.on_tick(11 * PERIOD_NS + second_ns - 1)  # raises stale, not the clear
+    assert [a.kind for a in early] == ["stale"]
+    cleared = [a for a in pipeline.on_tick(11 * PERIOD_NS + second_ns) if a.kind == "overload"]
+    assert [(a.active, a.value) for a in cleared] == [(False, 0.0)]
+    assert ("overload", None) not in pipeline.active
+
+
+def test_shed_frames_are_neither_dropped_nor_absences() -> None:
+    pipeline = make_pipeline()
+    feed(pipeline, [frame(0), frame(1)])
+    # seq 2..9 were shed (8 frames), seq 10 arrives: the gap is all shed.
+    outcome = pipeline.on_frame(frame(10), arrival_ns=10 * PERIOD_NS, shed=8)
+    assert outcome.dropped == 0 and outcome.alerts == []
+    # seq 11..14 missing: 2 shed, 2 lost on the way: 2 dropped.
+    outcome = pipeline.on_frame(frame(15, {1: (0.0, 0.0, 1000.0), 2: None}), 15 * PERIOD_NS, 2)
+    assert outcome.dropped == 2
+    # fiducial 2 absent on this frame and in 2 dropped frames: 3 absences, so missing.
+    assert [(a.kind, a.fiducial, a.value) for a in outcome.alerts] == [("missing", 2, 3.0)]
+
+
+def test_repeats_mark_every_active_alert_and_outputs_name_the_instance() -> None:
+    cfg = ServiceConfig()
+    pipeline = ArrayPipeline(
+        "trk", "arr", cfg, lambda ids: build_tracker(cfg, "arr", ids), instance="or-3"
+    )
+    outcomes = feed(pipeline, [frame(0), frame(1, {1: (0.0, 0.0, 1000.0), 2: None}),
+                               frame(2, {1: (0.0, 0.0, 1000.0), 2: None})])  # fmt: skip
+    assert outcomes[0].filtered is not None and outcomes[0].filtered.instance == "or-3"
+    (missing,) = outcomes[2].alerts
+    assert (missing.kind, missing.instance, missing.repeat) == ("missing", "or-3", False)
+    stale = pipeline.on_tick(2 * PERIOD_NS + 10**9)
+    assert [a.kind for a in stale] == ["stale"]
+    repeats = pipeline.repeats()
+    assert {(a.kind, a.fiducial) for a in repeats} == {("missing", 2), ("stale", None)}
+    assert all(a.repeat and a.active and a.instance == "or-3" for a in repeats)
+    assert pipeline.repeats() == repeats  # repeating changes nothing
+    cleared = pipeline.on_frame(frame(3), arrival_ns=3 * PERIOD_NS + 10**9).alerts
+    assert {(a.kind, a.active) for a in cleared} == {("stale", False), ("missing", False)}
+    assert pipeline.repeats() == []

@@ -1,0 +1,223 @@
+"""The cheap first step of a raw frame: stamp its arrival, keep the newest per stream.
+
+Zenoh's callback calls ``Ingest.offer`` and returns at once, so that no backlog builds up
+in Zenoh's buffers or in TCP, where nobody could see or bound its age. Each (tracker,
+array) stream has an ``Inbox`` holding at most one frame: a newer frame replaces the one
+waiting, which is *shed* (counted; the newest wins). The service's worker takes the
+streams that have a frame, one at a time, in the order they got one (``take``), so an
+array that floods replaces only its own frames and never delays another's by more than
+one frame of each.
+
+The table of inboxes is bounded (``max_streams``): a new stream takes the place of the
+one silent longest if that one has been silent ``forget_after_ns``; the worker is told
+(``evictions``) so that it drops the stream's state too. Inboxes are kept in order of
+their last arrival, so that one is found in O(1).
+
+No decoding happens here (the worker does it), and nothing here waits for anything but
+its own short lock.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+from .telemetry import StreamCounts
+from .wire import KeyExpressionError, RejectReason, parse_stream_key
+
+#: ``reject(counts, reason, key, detail)``: count and log a frame refused at ingest.
+Reject = Callable[[StreamCounts, RejectReason, str, str], None]
+
+
+class Inbox:
+    """One stream's waiting frame and its counts (fields guarded by the ingest's lock,
+    except ``stream``, which only the worker touches)."""
+
+    __slots__ = (
+        "array",
+        "arrival_ns",
+        "counts",
+        "evicted",
+        "key",
+        "last_arrival_ns",
+        "payload",
+        "queued",
+        "shed_waiting",
+        "stream",
+        "tracker",
+    )  # fmt: skip
+
+    def __init__(self, key: str, tracker: str, array: str, counts: StreamCounts) -> None:
+        self.key = key
+        self.tracker = tracker
+        self.array = array
+        self.counts = counts
+        #: The frame waiting for its turn and its arrival (monotonic ns), or None.
+        self.payload: bytes | None = None
+        self.arrival_ns = 0
+        #: Arrival of the newest frame received, accepted or not, ns.
+        self.last_arrival_ns = 0
+        #: Frames replaced since the worker last took one.
+        self.shed_waiting = 0
+        #: In the ready queue.
+        self.queued = False
+        #: Taken out of the table to make room; the worker drops its stream.
+        self.evicted = False
+        #: The worker's state of this stream (None until its first accepted frame).
+        self.stream: Any = None
+
+
+class Taken(NamedTuple):
+    """A frame the worker took: its stream, bytes, arrival (monotonic ns) and how many
+    frames of the stream were replaced (shed) since the previous one taken."""
+
+    inbox: Inbox
+    payload: bytes
+    arrival_ns: int
+    shed: int
+
+
+class Ingest:
+    """Newest-wins inboxes of the raw streams under ``{prefix}/raw/**``.
+
+    Args:
+        prefix: the key prefix.
+        new_counts: makes the counts of a new stream (tracker, array) -> StreamCounts.
+        unassigned: the counts of frames that belong to no stream.
+        reject: counts and logs a frame refused here (malformed key, full table,
+            oversize payload); called outside the lock.
+        max_streams: inboxes kept at most.
+        forget_after_ns: silence after which an inbox may give its place to a new one.
+        clock: monotonic ns (injected so that unit tests need not sleep).
+    """
+
+    def __init__(
+        self,
+        prefix: str,
+        new_counts: Callable[[str, str], StreamCounts],
+        unassigned: StreamCounts,
+        reject: Reject,
+        max_streams: int,
+        forget_after_ns: int,
+        clock: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        self._prefix = prefix
+        self._new_counts = new_counts
+        self._unassigned = unassigned
+        self._reject = reject
+        self._max_streams = max_streams
+        self._forget_after_ns = forget_after_ns
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._inboxes: OrderedDict[str, Inbox] = OrderedDict()
+        self._ready: deque[Inbox] = deque()
+        self._evicted: list[Inbox] = []
+        self.accepting = True
+
+    # -- Zenoh's threads ------------------------------------------------------------------
+
+    def offer(self, key: str, payload: bytes) -> None:
+        """File one raw sample (Zenoh's callback): never raises, never waits."""
+        arrival_ns = self._clock()
+        refused: tuple[StreamCounts, RejectReason, str] | None = None
+        with self._lock:
+            if not self.accepting:
+                return
+            inbox = self._inboxes.get(key)
+            if inbox is not None:
+                self._inboxes.move_to_end(key)
+            else:
+                inbox, refused = self._new_inbox(key, arrival_ns)
+            if inbox is not None:
+                inbox.counts.received += 1
+                inbox.last_arrival_ns = arrival_ns
+                if inbox.payload is not None:  # the waiting frame is shed: the newest wins
+                    inbox.shed_waiting += 1
+                    inbox.counts.shed_replaced += 1
+                inbox.payload, inbox.arrival_ns = payload, arrival_ns
+                if not inbox.queued:
+                    inbox.queued = True
+                    self._ready.append(inbox)
+                    self._wake.notify()
+        if refused is not None:
+            self._reject(refused[0], refused[1], key, refused[2])
+
+    def refuse(self, key: str, reason: RejectReason, detail: str) -> None:
+        """Count a sample refused before it was copied (e.g. too large) against its
+        stream if it has one, else as unassigned."""
+        with self._lock:
+            inbox = self._inboxes.get(key)
+            counts = self._unassigned if inbox is None else inbox.counts
+            counts.received += 1
+        self._reject(counts, reason, key, detail)
+
+    def _new_inbox(
+        self, key: str, arrival_ns: int
+    ) -> tuple[Inbox | None, tuple[StreamCounts, RejectReason, str] | None]:
+        """A new inbox for ``key`` (under the lock), or None with why it was refused."""
+        try:
+            tracker, array = parse_stream_key(self._prefix, "raw", key)
+        except KeyExpressionError as exc:
+            self._unassigned.received += 1
+            return None, (self._unassigned, "malformed", str(exc))
+        if len(self._inboxes) >= self._max_streams:
+            oldest = next(iter(self._inboxes.values()))
+            if arrival_ns - oldest.last_arrival_ns < self._forget_after_ns:
+                self._unassigned.received += 1
+                return None, (self._unassigned, "invalid", "too many streams")
+            del self._inboxes[oldest.key]
+            oldest.evicted = True
+            oldest.payload = None
+            self._evicted.append(oldest)
+        inbox = Inbox(key, tracker, array, self._new_counts(tracker, array))
+        self._inboxes[key] = inbox
+        return inbox, None
+
+    # -- the worker --------------------------------------------------------------------
+
+    def take(self, timeout_s: float) -> Taken | None:
+        """The next stream's waiting frame, waiting up to ``timeout_s`` for one."""
+        with self._lock:
+            if not self._ready and timeout_s > 0:
+                self._wake.wait(timeout_s)
+            while self._ready:
+                inbox = self._ready.popleft()
+                inbox.queued = False
+                payload = inbox.payload
+                if payload is None:  # evicted meanwhile
+                    continue
+                shed, inbox.shed_waiting, inbox.payload = inbox.shed_waiting, 0, None
+                return Taken(inbox, payload, inbox.arrival_ns, shed)
+        return None
+
+    def evictions(self) -> list[Inbox]:
+        """The inboxes taken out of the table since the last call (their streams must go)."""
+        with self._lock:
+            evicted, self._evicted = self._evicted, []
+        return evicted
+
+    def discard(self, inbox: Inbox) -> bool:
+        """Remove ``inbox`` if nothing waits in it (a stream whose first frame was
+        refused: garbage never holds a place); True if it was removed."""
+        with self._lock:
+            if inbox.payload is not None or inbox.evicted:
+                return False
+            if self._inboxes.get(inbox.key) is inbox:
+                del self._inboxes[inbox.key]
+            inbox.evicted = True
+        return True
+
+    def inboxes(self) -> list[Inbox]:
+        """Every inbox now, oldest last arrival first (a copy)."""
+        with self._lock:
+            return list(self._inboxes.values())
+
+    def close(self) -> None:
+        """Take no more frames (the bus is about to close)."""
+        with self._lock:
+            self.accepting = False
+            self._wake.notify_all()
