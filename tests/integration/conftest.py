@@ -117,9 +117,8 @@ def send_in_lockstep(
     for payload in payloads:
         before = progress()
         put(payload)
-        assert wait_until(lambda: progress() > before, timeout_s, period_s=0.0005), (
-            f"no answer within {timeout_s} s"
-        )
+        answered = wait_until(lambda: progress() > before, timeout_s, period_s=0.0005)  # noqa: B023
+        assert answered, f"no answer within {timeout_s} s"
 
 
 def start_service(tmp_path: Path, yaml_text: str = "", *extra_args: str) -> RunningService:

@@ -53,7 +53,9 @@ def test_a_burst_filters_only_the_newest_and_the_counts_add_up() -> None:
     clock, refusals = Clock(), Refusals()
     ingest, _ = make_ingest(clock, refusals)
     config = ServiceConfig()
-    pipeline = ArrayPipeline("cam", "femur", config, lambda ids: build_tracker(config, "femur", ids))
+    pipeline = ArrayPipeline(
+        "cam", "femur", config, lambda ids: build_tracker(config, "femur", ids)
+    )
     key = "kf/raw/cam/femur"
     ingest.offer(key, raw(0))
     first = ingest.take(0.0)
