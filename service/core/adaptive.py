@@ -263,8 +263,15 @@ class MotionAdaptiveFilter:
 
     def seed(self, rows: IntArray, velocity_mm_s: FloatArray, accel_mm_s2: FloatArray) -> None:
         """Give the live filters of ``rows`` (M,) this velocity and acceleration, (M, 3)
-        each, in every bank that holds them (``FilterBank.set_motion``)."""
-        for bank in self.banks():
+        each, in the moving and fast banks (``FilterBank.set_motion``).
+
+        Not in the still bank: the paper's ``P0`` holds ``v = 0`` to 1 mm/s, far
+        tighter than a velocity guessed from the others (their noise times the lever
+        arm), which it could then not unlearn; the moving banks' wide ``P0`` can.
+        """
+        for bank in (self.moving_bank, self.fast_bank):
+            if bank is None:
+                continue
             live = bank.group[rows] >= 0
             if live.any():
                 bank.set_motion(rows[live], velocity_mm_s[live], accel_mm_s2[live])
@@ -278,7 +285,7 @@ class MotionAdaptiveFilter:
         fast = None
         if self.fast_bank is not None and self._fast_run >= 0:
             fast = self.fast_bank.step(z_mm, dt_s)
-        return self._switch(moving, still, fast, dt_s)
+        return self._switch(moving, still, fast, dt_s, not moving.updated.all())
 
     def propose(self, z_mm: FloatArray, dt_s: float) -> Proposals | None:
         """The running banks' steps as single products, not taken (``FilterBank.propose``).
@@ -311,7 +318,8 @@ class MotionAdaptiveFilter:
         fast = None
         if proposal.fast is not None and self.fast_bank is not None:
             fast = self.fast_bank.take(proposal.fast)
-        return self._switch(moving, still, fast, dt_s)
+        # A proposed step is every fiducial seen: nothing coasts.
+        return self._switch(moving, still, fast, dt_s, False)
 
     def _output_of(self, moving: _T, still: _T | None, fast: _T | None) -> _T:
         """Which of this frame's three (bank, step, result) is the output's."""
@@ -322,20 +330,25 @@ class MotionAdaptiveFilter:
         return still
 
     def _switch(
-        self, moving: StepResult, still: StepResult | None, fast: StepResult | None, dt_s: float
+        self,
+        moving: StepResult,
+        still: StepResult | None,
+        fast: StepResult | None,
+        dt_s: float,
+        coasting: bool,
     ) -> StepResult:
         """Decide the output from this frame's results (None: that bank was not stepped),
-        look after the fast bank and the coasting filters; the output bank's result."""
+        look after the fast bank and the filters that coast (``coasting``: some do);
+        return the output bank's result."""
         if fast is not None:
             self._fast_run += 1
             started = fast.initialised
             if started.any():
                 self._seed_fast(started)
-        was_moving = self.moving
         self._decide(moving, still)
         if self.fast_bank is not None:
-            self._decide_fast(moving, fast, was_moving)
-        if not moving.updated.all():
+            self._decide_fast(moving, fast)
+        if coasting:
             self._coast(moving, dt_s)
         self.still_run = 0 if self.moving else self.still_run + 1
         return self._output_of(moving, still, fast)
@@ -372,33 +385,41 @@ class MotionAdaptiveFilter:
         if self.moving and self._settled >= s.settle_frames:
             self.moving = False
 
-    def _decide_fast(self, moving: StepResult, fast: StepResult | None, was_moving: bool) -> None:
-        """Moving or fast (``self.fast``) from the moving bank's innovations; the fast
-        bank starts when the array starts moving and stops when it is still."""
+    def _decide_fast(self, moving: StepResult, fast: StepResult | None) -> None:
+        """Moving or fast (``self.fast``) from the moving bank's innovations, and whether
+        the fast bank runs: while they are above ``fast_exit_nis`` or it is the output.
+
+        A fast bank that starts has every filter start at its next measurement, with
+        the moving bank's motion (``_seed_fast``): the fast model forgets its state
+        within frames, so it need not run while the moving model fits.
+        """
         s = self.settings
         if not self.moving:
             self.fast = False
             self.fast_stat = float("nan")
             self._fast_run = -1
             return
-        if not was_moving or self._fast_run < 0:
-            # Every filter starts at its next measurement (and takes the moving bank's
-            # motion then): the fast model forgets its old state within frames anyway.
-            assert self.fast_bank is not None
-            self.fast_bank.reset(np.ones(self.n, dtype=bool))
-            self._fast_run = 0
         frame_stat = trimmed_mean_nis(moving.nis)
         if math.isfinite(frame_stat):
             if math.isfinite(self.fast_stat):
                 self.fast_stat += s.smoothing * (frame_stat - self.fast_stat)
             else:
                 self.fast_stat = frame_stat
-        if fast is None or self._fast_run < s.fast_warmup_frames:
-            self.fast = False
-        elif self.fast:
+        if self.fast:
             self.fast = not self.fast_stat < s.fast_exit_nis
         else:
-            self.fast = self.fast_stat > s.fast_enter_nis
+            self.fast = (
+                fast is not None
+                and self._fast_run >= s.fast_warmup_frames
+                and self.fast_stat > s.fast_enter_nis
+            )
+        needed = self.fast or self.fast_stat > s.fast_exit_nis
+        if needed and self._fast_run < 0:
+            assert self.fast_bank is not None
+            self.fast_bank.reset(np.ones(self.n, dtype=bool))
+            self._fast_run = 0
+        elif not needed:
+            self._fast_run = -1
 
     def _seed_fast(self, started: BoolArray) -> None:
         """The fast bank's filters that started on this frame take the moving bank's

@@ -75,7 +75,7 @@ class Whiteness:
         self._cross = [0.0] * n
         self._square = [0.0] * n
         self._pairs = [0] * n
-        self._prev: list[tuple[float, float, float] | None] = [None] * n
+        self._prev: list[list[float] | None] = [None] * n
 
     def forget(self, rows: list[int]) -> None:
         """Forget the history of ``rows`` (their filters restarted)."""
@@ -89,23 +89,34 @@ class Whiteness:
         median ``ρ`` over fiducials with enough pairs (NaN if fewer than two have)."""
         alpha = self.smoothing
         wx, wy, wz = self._w
+        cross_sums, square_sums, pairs, previous = (
+            self._cross,
+            self._square,
+            self._pairs,
+            self._prev,
+        )
         rhos: list[float] = []
-        # Plain floats: four rows of three numbers.
-        for i, (x, y, z) in enumerate(innovation_mm.tolist()):
-            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-                self._prev[i] = None
+        # Plain floats: four rows of three numbers (``v - v == 0`` is False for NaN, inf).
+        for i, row in enumerate(innovation_mm.tolist()):
+            x, y, z = row
+            if not (x - x == 0.0 and y - y == 0.0 and z - z == 0.0):
+                previous[i] = None
                 continue
-            prev = self._prev[i]
-            self._prev[i] = (x, y, z)
-            if prev is not None:
-                px, py, pz = prev
-                cross = x * px * wx + y * py * wy + z * pz * wz
-                square = x * x * wx + y * y * wy + z * z * wz
-                self._cross[i] += alpha * (cross - self._cross[i])
-                self._square[i] += alpha * (square - self._square[i])
-                self._pairs[i] += 1
-            if self._pairs[i] >= self.min_pairs and self._square[i] > 0.0:
-                rhos.append(self._cross[i] / self._square[i])
+            prev = previous[i]
+            previous[i] = row
+            if prev is None:
+                continue
+            px, py, pz = prev
+            cross = cross_sums[i] + alpha * (
+                x * px * wx + y * py * wy + z * pz * wz - cross_sums[i]
+            )
+            square = square_sums[i] + alpha * (
+                x * x * wx + y * y * wy + z * z * wz - square_sums[i]
+            )
+            cross_sums[i], square_sums[i] = cross, square
+            pairs[i] += 1
+            if pairs[i] >= self.min_pairs and square > 0.0:
+                rhos.append(cross / square)
         m = len(rhos)
         if m < 2:
             return math.nan

@@ -248,7 +248,7 @@ class ArrayTracker:
                 result = self.adaptive.step(z_mm, dt_s)
             else:
                 result = self.bank.step(z_mm, dt_s)
-            if result.initialised.any():
+            if self.adaptive is not None and result.initialised.any():
                 result = self._seed(result)
         else:
             self._last_seen = [frame] * n
@@ -384,8 +384,10 @@ class ArrayTracker:
         The others are the output bank's fiducials that took a measurement on this
         frame; their posterior velocities and accelerations, fitted as a rigid motion,
         give the velocity and acceleration at the started fiducial's measurement. With
-        no such other fiducial a filter starts at rest, as the paper's does.
+        no such other fiducial a filter starts at rest, as the paper's does. Only the
+        motion-adaptive filter's moving banks are seeded (``MotionAdaptiveFilter.seed``).
         """
+        assert self.adaptive is not None
         started = result.initialised
         others = result.updated
         if not others.any():
@@ -397,10 +399,9 @@ class ArrayTracker:
         rows = np.flatnonzero(started)
         v = np.array([rigid_rate(points, velocities, result.position_mm[r]) for r in rows])
         a = np.array([rigid_rate(points, accels, result.position_mm[r]) for r in rows])
-        if self.adaptive is not None:
-            self.adaptive.seed(rows, v, a)
-        else:
-            self.bank.set_motion(rows, v, a)
+        self.adaptive.seed(rows, v, a)
+        if not self.adaptive.moving:
+            return result  # the output is the still bank, which is not seeded
         velocity = result.velocity_mm_s.copy()
         velocity[rows] = v
         return result._replace(velocity_mm_s=velocity)
