@@ -31,6 +31,11 @@ DEFAULT_KEEP_ALIVE = 4
 #: drops, µs. Zenoh's default, 1000 µs, lets one slow subscriber cost the frame path a
 #: millisecond per put; a fresh pose a few µs later is worth more than a late one.
 DEFAULT_WAIT_BEFORE_DROP_US = 50
+#: Batches the send queue of the REAL_TIME priority holds (Zenoh's default 2, at most
+#: 16): every kf message is REAL_TIME and express, one message a batch, so a burst of
+#: 16 frames put at once (16 arrays of one camera frame) fits without waiting, and the
+#: short wait above then only ever drops for a link that is really full.
+DEFAULT_REAL_TIME_BATCHES = 16
 #: Reconnection after a link is lost: first retry after 200 ms, growing by 1.25 per
 #: attempt up to 1 s (a router back after a 1 s outage is found within ~0.2 s).
 DEFAULT_RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 1.25}

@@ -28,6 +28,7 @@ from .bus_settings import (
     DEFAULT_LOW_LATENCY,
     DEFAULT_MODE,
     DEFAULT_MULTICAST_SCOUTING,
+    DEFAULT_REAL_TIME_BATCHES,
     DEFAULT_RETRY,
     DEFAULT_WAIT_BEFORE_DROP_US,
     BusSettings,
@@ -163,6 +164,7 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
                 "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
                 DEFAULT_WAIT_BEFORE_DROP_US,
             )
+            _insert(config, "transport/link/tx/queue/size/real_time", DEFAULT_REAL_TIME_BATCHES)
             _insert(config, "connect/retry", DEFAULT_RETRY)
         if chosen(settings.low_latency, DEFAULT_LOW_LATENCY):
             _insert(config, "transport/unicast/lowlatency", True)
