@@ -131,7 +131,7 @@ def start(args: list[str], cwd: Path, log: Path) -> subprocess.Popen[bytes]:
                                 env=dict(os.environ, PYTHONUNBUFFERED="1"))  # fmt: skip
 
 
-def stop(proc: subprocess.Popen[bytes], timeout_s: float = 5.0) -> int:
+def stop(proc: subprocess.Popen[bytes], timeout_s: float = 15.0) -> int:
     """SIGTERM ``proc`` (by PID), SIGKILL after ``timeout_s``; its exit code."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
@@ -368,7 +368,9 @@ def test_the_service_accounts_for_every_frame(procedure: Procedure) -> None:
 def test_every_published_frame_reaches_the_ui(procedure: Procedure) -> None:
     frames = [FILTERED_DECODER.decode(p) for p in procedure.ui_filtered]
     seqs = [f.seq for f in frames]
-    assert len(frames) == procedure.published
+    # (Were one missing, the recording says where: a frame both the UI and the recorder
+    # lack left the service's own link, whose DROP congestion control waits 50 µs.)
+    assert len(frames) == procedure.published, sorted(set(range(SIM_FRAMES)) - set(seqs))
     assert seqs == sorted(set(seqs)) and set(seqs) <= set(range(SIM_FRAMES))
     assert seqs[0] == 0 and seqs[-1] == SIM_FRAMES - 1
     assert {f.instance for f in frames} == {INSTANCE}, "outputs must name their instance"
