@@ -10,10 +10,17 @@ Prints one table (median and worst over seeds where it says so):
 * false ``occluded``/``geometry`` alarms per hour on nominal still and hand-held streams;
 * reconstruction RMS of a covered fiducial and of one missing for 2 s on a moving array,
   on the paper's coplanar array and on a tetrahedral one of similar size (what geometry
-  would meet the targets), with each fiducial's lever-arm gain over the other three.
+  would meet the targets), with each fiducial's lever-arm gain over the other three;
+* the ``fast`` scenario (issue 14: up to 3 m/s and 30 m/s² at 120 fps, 25 % dropouts,
+  0.03 mm noise), per band of true speed: the distance of the published position from
+  the measurements and from the truth, beside the plain constant-acceleration filter's
+  (``motion_bands.plain``); positions published while not seen; the worst frame after a
+  gap; false alarms per hour. The same for motion past the model (2–5 m/s, 30–100 m/s²);
+* the ``drift`` scenario (1–5 mm/s, 70 fps, 0.02 mm noise) and a 3 mm/s drift, and the
+  distance from the measurements at other noise levels, with that of the truth itself.
 
-Run: ``.venv/bin/python benchmarks/robustness.py [--seeds N]`` (default 3; about 3 minutes
-on an idle 2-core machine).
+Run: ``.venv/bin/python benchmarks/robustness.py [--seeds N]`` (default 3, at least 10
+for the paper data and the fast streams; about 3 minutes on an idle 2-core machine).
 """
 
 from __future__ import annotations
@@ -24,8 +31,17 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from motion_bands import (  # benchmarks/, beside this script
+    BANDS_MM_S,
+    Bands,
+    after_gap_worst,
+    alarm_raises,
+    band_name,
+    plain,
+    track,
+)
 
-from kf_clients.sim.scenarios import generator, motion, occlusion, paper
+from kf_clients.sim.scenarios import drift, fast, generator, motion, occlusion, paper
 from kf_clients.sim.scenarios.base import PAPER_NOISE_STD_MM, Scenario, measured
 from kf_service.assembly import build_tracker
 from kf_service.config import ArrayConfig, FilterConfig, ServiceConfig
@@ -211,6 +227,119 @@ def lever_arm_gains(geometry_mm: np.ndarray) -> str:
     return ", ".join(f"{row + 1} {gain:.1f}" for row, gain in enumerate(gains))
 
 
+def fast_rows(seeds: range) -> list[tuple[str, str]]:
+    """The ``fast`` scenario per speed band beside the plain filter, gaps, false alarms;
+    and motion past the model."""
+    rows: list[tuple[str, str]] = []
+    service, baseline = Bands(), Bands()
+    gap_service = gap_plain = 0.0
+    occluded = geometry = 0
+    hours = 0.0
+    for seed in seeds:
+        sc = fast.generate(seed)
+        positions, results = track(
+            build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4]), sc
+        )
+        reference = plain(sc)
+        service.add(sc, positions)
+        baseline.add(sc, reference)
+        gap_service = max(gap_service, after_gap_worst(sc, positions))
+        gap_plain = max(gap_plain, after_gap_worst(sc, reference))
+        a, b = alarm_raises(results)
+        occluded, geometry = occluded + a, geometry + b
+        hours += sc.n_frames / sc.rate_hz / 3600.0
+    for band, s, p in zip(BANDS_MM_S, service.bands, baseline.bands, strict=True):
+        rows.append(
+            (
+                f"fast {band_name(band)} ({len(seeds)} × 60 s)",
+                f"from the measurements {s.meas_rms:.3f} mm (max {s.meas_max:.2f}), truth "
+                f"{s.truth_rms:.3f}; plain filter {p.meas_rms:.3f} (max {p.meas_max:.2f}), "
+                f"truth {p.truth_rms:.3f}",
+            )
+        )
+    s, p = service.overall(), baseline.overall()
+    rows.append(
+        (
+            "fast, published while not seen",
+            f"from the truth {s.unseen_rms:.1f} mm RMS (max {s.unseen_max:.0f}); plain "
+            f"filter {p.unseen_rms:.1f} (max {p.unseen_max:.0f})",
+        )
+    )
+    rows.append(
+        (
+            "fast, worst frame after a gap",
+            f"{gap_service:.2f} mm from the measurement; plain filter {gap_plain:.2f} mm",
+        )
+    )
+    alarms_per_h = (occluded + geometry) / hours
+    rows.append(
+        (
+            "fast, false alarms",
+            f"occluded {occluded}, geometry {geometry} in {hours * 60:.0f} min "
+            + (
+                f"(< {3 / hours:.0f}/h at 95 %)" if alarms_per_h == 0 else f"({alarms_per_h:.1f}/h)"
+            ),
+        )
+    )
+    past, past_plain = Bands(), Bands()
+    for seed in seeds[:3]:
+        sc = fast.generate(seed, rate_hz=70.0, max_speed_mm_s=5000.0, max_accel_mm_s2=1e5)
+        positions, _ = track(build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4]), sc)
+        past.add(sc, positions)
+        past_plain.add(sc, plain(sc))
+    s, p = past.overall(), past_plain.overall()
+    worst = max(band.meas_rms for band in past.bands if band.meas_n)
+    rows.append(
+        (
+            "past the model (5 m/s, 100 m/s², 70 fps)",
+            f"from the measurements {s.meas_rms:.3f} mm (worst band {worst:.3f}, max "
+            f"{s.meas_max:.2f}); plain filter {p.meas_rms:.2f} (max {p.meas_max:.1f})",
+        )
+    )
+    return rows
+
+
+def drift_rows(seeds: range) -> list[tuple[str, str]]:
+    """The ``drift`` scenario and a 3 mm/s drift beside the plain filter, and the distance
+    from the measurements at other noise levels (beside that of the truth itself)."""
+    rows: list[tuple[str, str]] = []
+    cases: list[tuple[str, dict[str, object]]] = [
+        ("drift 1–5 mm/s (70 fps, 0.02 mm)", {}),
+        ("drift peaking at 3 mm/s", {"speed_mm_s": (3.0, 3.0)}),
+    ]
+    for noise in (0.01, 0.03, 0.05):
+        cases.append((f"drift 1–5 mm/s, {noise} mm noise", {"noise_std_mm": (noise,) * 3}))
+    for name, options in cases:
+        errors: dict[str, list[np.ndarray]] = {"service": [], "plain": [], "truth": []}
+        truth_err: list[np.ndarray] = []
+        for seed in seeds:
+            sc = drift.generate(seed, **options)  # type: ignore[arg-type]
+            positions, _ = track(
+                build_tracker(config({}, sc.geometry_mm), "array", [1, 2, 3, 4]), sc
+            )
+            start = round(sc.rate_hz)
+            for label, out in (
+                ("service", positions),
+                ("plain", plain(sc)),
+                ("truth", sc.truth_mm),
+            ):
+                errors[label].append(np.linalg.norm(out - sc.raw_mm, axis=2)[start:].ravel())
+            truth_err.append(np.linalg.norm(positions - sc.truth_mm, axis=2)[start:].ravel())
+        parts = []
+        for label in ("service", "plain", "truth"):
+            e = np.concatenate(errors[label])
+            parts.append(f"{np.sqrt((e**2).mean()):.3f} (max {e.max():.3f})")
+        t = np.concatenate(truth_err)
+        rows.append(
+            (
+                name,
+                f"from the measurements {parts[0]} mm, truth {np.sqrt((t**2).mean()):.3f}; "
+                f"plain filter {parts[1]}; the truth itself {parts[2]}",
+            )
+        )
+    return rows
+
+
 def fmt(values: list[float]) -> str:
     if not values:
         return "n/a"
@@ -377,6 +506,9 @@ def main() -> None:
             e = np.linalg.norm(np.where(ok[..., None], pos - truth, 0.0), axis=2)[BURN_IN:]
             rms.append(float(np.sqrt((e[ok[BURN_IN:]] ** 2).mean())))
         rows.append(("dropout, default + geometry", f"RMS {np.median(rms):.3f} mm"))
+
+    rows.extend(fast_rows(range(max(args.seeds, 10))))
+    rows.extend(drift_rows(seeds))
 
     # Step time: the default tracker with geometry against a bare FilterBank, same run.
     sc = motion.generate(0, duration_s=20.0)

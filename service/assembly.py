@@ -73,7 +73,11 @@ def build_tracker(config: ServiceConfig, array: str, fiducial_ids: list[int]) ->
             coast_velocity_s=a.coast_velocity_s,
             coast_accel_s=a.coast_accel_s,
         )
-    gate = GateSettings(f.gate.nis_gate, f.gate.max_consecutive) if f.gate_on else None
+    gate = (
+        GateSettings(f.gate.nis_gate, f.gate.max_consecutive, reacquire=f.gate.reacquire)
+        if f.gate_on
+        else None
+    )
     geometry = None
     if f.occlusion_on:
         entry = next((entry for entry in config.arrays if entry.name == array), None)

@@ -107,6 +107,7 @@ class GateConfig(_Section):
     enabled: bool | None = None
     nis_gate: PositiveFloat = 30.0
     max_consecutive: int = Field(2, ge=1)
+    reacquire: bool = True
 
 
 class OcclusionConfig(_Section):

@@ -383,15 +383,17 @@ class MotionAdaptiveFilter:
             self._settled = -1  # must be restarted before it is trusted again
             return
         if self.moving and self._settled >= s.settle_frames:
-            self.moving = False
+            # Not while the restarted still bank lacks a fiducial the moving one holds
+            # (not seen since the restart): it would be published as lost.
+            self.moving = bool((self.moving_bank.initialised & ~self.still.initialised).any())
 
     def _decide_fast(self, moving: StepResult, fast: StepResult | None) -> None:
         """Moving or fast (``self.fast``) from the moving bank's innovations, and whether
         the fast bank runs: while they are above ``fast_exit_nis`` or it is the output.
 
-        A fast bank that starts has every filter start at its next measurement, with
-        the moving bank's motion (``_seed_fast``): the fast model forgets its state
-        within frames, so it need not run while the moving model fits.
+        A fast bank that starts takes the moving bank's estimates (``_start_fast``): the
+        fast model forgets its state within frames, so it need not run while the moving
+        model fits.
         """
         s = self.settings
         if not self.moving:
@@ -415,11 +417,19 @@ class MotionAdaptiveFilter:
             )
         needed = self.fast or self.fast_stat > s.fast_exit_nis
         if needed and self._fast_run < 0:
-            assert self.fast_bank is not None
-            self.fast_bank.reset(np.ones(self.n, dtype=bool))
-            self._fast_run = 0
+            self._start_fast()
         elif not needed:
             self._fast_run = -1
+
+    def _start_fast(self) -> None:
+        """Start the fast bank from the moving bank's estimates (state, ``P0``): every
+        fiducial the moving bank holds is then in the fast bank too, seen or not."""
+        assert self.fast_bank is not None
+        self.fast_bank.reset(np.ones(self.n, dtype=bool))
+        rows = np.flatnonzero(self.moving_bank.initialised)
+        if rows.size:
+            self.fast_bank.start(rows, self.moving_bank.x[rows])
+        self._fast_run = 0
 
     def _seed_fast(self, started: BoolArray) -> None:
         """The fast bank's filters that started on this frame take the moving bank's

@@ -199,6 +199,25 @@ class FilterBank:
         x[rows, :, 1] = velocity_mm_s
         x[rows, :, 2] = accel_mm_s2
 
+    def start(self, rows: IntArray, state: FloatArray) -> None:
+        """Start the filters of ``rows`` (M,), which must hold none, at ``state``.
+
+        ``state`` is (M, 3, 3): axis × ``[p, v, a]`` per fiducial. The covariance is
+        ``P0``, as for a filter started at a measurement, in a group of its own (so the
+        group follows the start path from its next update). Used to start one bank from
+        another's estimates (the fast model from the moving one) when the fiducial is
+        not seen on the frame it is needed. Not part of the paper's filter.
+        """
+        if (self.group[rows] != _UNINITIALISED).any():
+            raise ValueError("start: some rows already hold a filter")
+        self._w = self._w.copy()
+        self.x[rows] = state
+        self.pg = np.concatenate([self.pg, np.broadcast_to(self.p0, (1, 3, 3, 3))])
+        self.group[rows] = self.pg.shape[0] - 1
+        self._sources.append(_Source(pending=True))
+        self._merge_groups()
+        self._after_regroup()
+
     def damp(self, rows: IntArray, keep_velocity: float, keep_accel: float) -> None:
         """Shrink the velocity and acceleration of the coasting filters ``rows`` (M,).
 

@@ -100,11 +100,15 @@ class GateSettings:
         max_consecutive: frames in a row one fiducial may be rejected (a step outlasts it).
         young_frames: a filter that (re)started fewer frames ago is not gated: its
             prediction cannot be trusted yet.
+        reacquire: review the gate where the geometry or a gap has a say
+            (``ArrayTracker._returns``) and start restarted filters with the others'
+            motion; False: every fiducial is judged by its own prediction alone.
     """
 
     nis_gate: float = 30.0
     max_consecutive: int = 2
     young_frames: int = 20
+    reacquire: bool = True
 
 
 class ArrayTracker:
@@ -232,14 +236,14 @@ class ArrayTracker:
                     review = self.vouch is not None or (
                         self.adaptive is not None and self.adaptive.fast
                     )
-                    if any(returning) or (any(rejected) and review):
+                    if gate.reacquire and (any(returning) or (any(rejected) and review)):
                         rejected = self._returns(
                             z_mm, seen, returning, prior.position_mm, nis_pred, rejected
                         )
                     if any(rejected):
                         z_mm = z_mm.copy()
                         z_mm[np.array(rejected)] = np.nan
-                elif any(returning):
+                elif gate.reacquire and any(returning):
                     self._returns(z_mm, seen, returning, prior.position_mm, nis_pred, rejected)
             self._last_seen = [
                 frame if hit else last for hit, last in zip(seen, last_seen, strict=True)
@@ -248,7 +252,8 @@ class ArrayTracker:
                 result = self.adaptive.step(z_mm, dt_s)
             else:
                 result = self.bank.step(z_mm, dt_s)
-            if self.adaptive is not None and result.initialised.any():
+            reacquire = self.gate is not None and self.gate.reacquire
+            if reacquire and self.adaptive is not None and result.initialised.any():
                 result = self._seed(result)
         else:
             self._last_seen = [frame] * n
