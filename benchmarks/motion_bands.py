@@ -187,6 +187,24 @@ def after_gap_worst(scenario: Scenario, positions: np.ndarray) -> float:
     return worst
 
 
+def after_gap_truth(scenario: Scenario, positions: np.ndarray) -> tuple[float, int, float]:
+    """Distance from the truth in the first ``AFTER_GAP_FRAMES`` frames of each return:
+    (sum of squares mm², count, max mm), for streams whose returns carry spikes (there
+    the distance from the measurement says nothing)."""
+    from_truth = np.linalg.norm(positions - scenario.truth_mm, axis=2)
+    total, count, worst = 0.0, 0, 0.0
+    for label, _first, end in scenario.events:
+        if not label.startswith("missing:"):
+            continue
+        row = int(np.flatnonzero(scenario.fiducial_ids == int(label.split(":")[1]))[0])
+        after = from_truth[end : end + AFTER_GAP_FRAMES, row]
+        after = after[np.isfinite(after)]
+        total += float((after**2).sum())
+        count += int(after.size)
+        worst = max(worst, float(after.max())) if after.size else worst
+    return total, count, worst
+
+
 def alarm_raises(results: list[TrackResult]) -> tuple[int, int]:
     """Raises of ``occluded`` (any fiducial) and of ``geometry`` over a stream."""
     occluded = np.array([r.occluded for r in results if r.occluded is not None]).astype(int)

@@ -178,9 +178,10 @@ class ArrayTracker:
         # geometry vouched for its measurement is trusted at once.
         self._trust_born = [0] * n
         self._last_used = [0] * n
-        # The last frame each fiducial was seen (a finite row, used or rejected): one
-        # not seen on the frame before is returning from a gap.
-        self._last_seen = [0] * n
+        # Per fiducial: not seen at least once since its filter last took a measurement.
+        # One that is seen again is returning from a gap (also on the frame after its
+        # first measurement was rejected); one rejected while seen throughout is not.
+        self._coasted = [False] * n
         self._no_rows = [False] * n  # never written: the usual "rejected"
         # Rows the geometry vouched for on this frame's return: trusted at once.
         self._trust_now: list[int] = []
@@ -222,9 +223,8 @@ class ArrayTracker:
                 math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
                 for x, y, z in z_mm.tolist()
             ]
-            last_seen = self._last_seen
-            back = frame - 1
-            returning = [hit and last < back for hit, last in zip(seen, last_seen, strict=True)]
+            coasted = self._coasted
+            returning = [hit and gap for hit, gap in zip(seen, coasted, strict=True)]
             if self.gate is not None:
                 gate = self.gate
                 prior = predict(self._output_bank(), dt_s)
@@ -245,9 +245,6 @@ class ArrayTracker:
                         z_mm[np.array(rejected)] = np.nan
                 elif gate.reacquire and any(returning):
                     self._returns(z_mm, seen, returning, prior.position_mm, nis_pred, rejected)
-            self._last_seen = [
-                frame if hit else last for hit, last in zip(seen, last_seen, strict=True)
-            ]
             if self.adaptive is not None:
                 result = self.adaptive.step(z_mm, dt_s)
             else:
@@ -255,8 +252,13 @@ class ArrayTracker:
             reacquire = self.gate is not None and self.gate.reacquire
             if reacquire and self.adaptive is not None and result.initialised.any():
                 result = self._seed(result)
-        else:
-            self._last_seen = [frame] * n
+            used = (result.updated | result.initialised).tolist()
+            self._coasted = [
+                not hit or (gap and not took)
+                for hit, gap, took in zip(seen, coasted, used, strict=True)
+            ]
+        elif any(self._coasted):
+            self._coasted = [False] * n
         output = self._output_bank()
         if usual or (rejected is self._no_rows and result.updated.all()):
             # Every filter live and updated: TRACKING throughout, nothing coasts.
@@ -325,12 +327,13 @@ class ArrayTracker:
         prediction misses (NIS above the gate), or whose gap was longer than
         ``COAST_TRUST_FRAMES`` on a moving array (its coasted velocity is stale), is
         restarted at the measurement: trusted at once when the other fiducials' rigid
-        fit vouches for it, rejected as a spike when that fit refutes it, simply
-        restarted when nothing can tell. A filter that is not live (the pipeline dropped
-        it) restarts anyway, trusted at once if vouched. A fiducial that was seen on the
-        last frame and fails the gate is not rejected when the geometry vouches for it:
-        it is the array turning faster than its filter, not a spike; nor, while the fast
-        model is the output, when the geometry cannot tell.
+        fit vouches for it, rejected as a spike when that fit refutes it (for at most
+        ``max_consecutive`` frames), simply restarted when nothing can tell. A filter
+        that is not live (the pipeline dropped it) restarts anyway, trusted at once if
+        vouched. A fiducial that was seen on the last frame and fails the gate is not
+        rejected when the geometry vouches for it: it is the array turning faster than
+        its filter, not a spike; nor, while the fast model is the output, when the
+        geometry cannot tell.
         """
         assert self.gate is not None
         level = self.gate.nis_gate
@@ -352,14 +355,17 @@ class ArrayTracker:
                 if self._vouched(z_mm, seen, row) is True:
                     self._trust_now.append(row)
                 continue
-            stale = moving and self._last_seen[row] < stale_before
+            stale = moving and self._last_used[row] < stale_before
             if nis_pred[row] <= level and not stale:
                 continue  # its coasted prediction holds: an ordinary update
             # A miss is for the geometry to confirm; a stale prediction that happens to
             # be near is not, so only the measurement's agreement is asked then.
             missed = nis_pred[row] > level
             verdict = self._vouched(z_mm, seen, row, predicted_mm[row] if missed else None)
-            if verdict is False and missed:
+            if verdict is False and missed and self._over_run[row] <= self.gate.max_consecutive:
+                # A spike, for as many frames as the gate rejects one; a lasting
+                # disagreement (a covered fiducial coming back) is taken, untrusted,
+                # for the occlusion tests to judge.
                 out[row] = True
                 continue
             out[row] = False

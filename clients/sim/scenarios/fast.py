@@ -30,6 +30,12 @@ frames, gaps of seconds). What is simulated, and why:
   R = 0.15² mm², as in the measurement the issue reports). At this noise a filtered
   position's distance from the raw one is almost all lag.
 
+- **Returns with a spike** (``return_spike_mm``, 0 by default): a marker coming out of
+  an occlusion is often partly hidden for a frame, its centroid displaced. With it, on
+  half the returns after a gap of ``SPIKE_AFTER_FRAMES`` or more, the first frame seen
+  is displaced by that much in a random direction (``events``: ``("spike:ID", k,
+  k + 1)``).
+
 Every frame is sent (a marker the cameras lose is a null row, not a missing frame).
 """
 
@@ -58,6 +64,10 @@ CREEP_S = (1.0, 3.0)
 WORKSPACE_MM = 600.0
 #: Frames at the start with every marker seen (the tracker and the filters start).
 LEAD_IN_S = 0.5
+#: Gap after which a return may carry a spike (``return_spike_mm``), frames; and the
+#: share of such returns that do.
+SPIKE_AFTER_FRAMES = 4
+SPIKE_SHARE = 0.5
 #: Share of the bounds a move's computed peaks may use: the unit profile is sampled,
 #: the frames fall between its samples.
 BOUND_MARGIN = 0.97
@@ -244,6 +254,7 @@ def generate(
     dropout_fraction: float = DROPOUT_FRACTION,
     max_gap_s: float = MAX_GAP_S,
     geometry_mm: FloatArray | None = None,
+    return_spike_mm: float = 0.0,
 ) -> Scenario:
     """A fast, dropout-ridden stream of ``round(duration_s · rate_hz)`` frames.
 
@@ -260,6 +271,8 @@ def generate(
         max_gap_s: longest missing spell, s.
         geometry_mm: the body's markers about its centre, (N, 3) mm; None for
             ``FAST_GEOMETRY_MM``.
+        return_spike_mm: size of the spike on returns (module docstring), mm; drawn
+            after the noise, so a seed's stream is otherwise the same.
     """
     if not 0.0 <= dropout_fraction < 1.0:
         raise ValueError(f"dropout_fraction must be in [0, 1), got {dropout_fraction}")
@@ -277,6 +290,14 @@ def generate(
     )
     raw = measured(truth, rng, noise_std_mm)
     raw[missing] = np.nan
+    if return_spike_mm > 0.0:
+        spikes = []
+        for label, first, end in events:
+            row = int(label.split(":")[1]) - 1
+            if end - first >= SPIKE_AFTER_FRAMES and end < n_frames and rng.uniform() < SPIKE_SHARE:
+                raw[end, row] += return_spike_mm * _unit(rng)
+                spikes.append((f"spike:{row + 1}", end, end + 1))
+        events = sorted(events + spikes, key=lambda event: (event[1], event[0]))
     return Scenario(
         name="fast",
         rate_hz=rate_hz,
