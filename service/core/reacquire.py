@@ -33,6 +33,16 @@ from .geometry import RigidFitter
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
+#: χ² (3 dof) of the jump from the prediction to the measurement, in the placement's
+#: covariance, above which the geometry tells the two apart (exceeded by chance with
+#: probability 1.1·10⁻³): lower than the gate's level, since the gate has already found
+#: the prediction and the measurement far apart in the filter's own covariance.
+DISTINCT_LEVEL = 16.0
+#: How much nearer (in χ²) the placement must be to the measurement than the prediction
+#: for the geometry to vouch: a genuine return sits at its placement (χ² ~ 3) and far from
+#: a stale prediction; a spike along a direction the fit hardly sees is near neither.
+NEARER = 4.0
+
 
 class Vouch:
     """Whether the other fiducials' rigid fit agrees with a returning one's measurement.
@@ -70,12 +80,15 @@ class Vouch:
         """Whether the rigid fit of ``z_mm[others]`` vouches for ``z_mm[row]``.
 
         ``z_mm`` (N, 3) mm, ``others`` (N,) the seen rows to fit (not ``row``),
-        ``predicted_mm`` (3,) the filter's prediction for ``row`` if it has one. True:
-        the measurement agrees with its placement and the prediction does not (the
-        prediction is what is wrong). False: the measurement disagrees (a spike). None:
+        ``predicted_mm`` (3,) the filter's prediction for ``row`` if it has one.
+
+        True: the measurement agrees with its placement, and the placement is precise
+        enough to tell it from the prediction (their difference above
+        ``DISTINCT_LEVEL`` and ``NEARER`` times the measurement's own χ²): the
+        prediction is what is wrong. False: the measurement disagrees (a spike). None:
         cannot tell: fewer than three others (or collinear ones), or the placement is
-        too uncertain to refute the prediction either (a direction the others' lever
-        arm magnifies, like the normal of a coplanar array at its far fiducial).
+        too uncertain to tell the two apart (a direction the others' lever arm
+        magnifies, like the normal of a coplanar array at its far fiducial).
         """
         fit = self._fitter.fit(z_mm, others)
         if fit is None:
@@ -87,12 +100,17 @@ class Vouch:
         cov = self._r + self._r_mean * (rotation @ self._gain(others, row) @ rotation.T)
         inverse = np.linalg.inv(cov)
         residual = z_mm[row] - placed
-        if float(residual @ inverse @ residual) > self.level:
+        off = float(residual @ inverse @ residual)
+        if off > self.level:
             return False
         if predicted_mm is None:
             return True
-        miss = predicted_mm - placed
-        return True if float(miss @ inverse @ miss) > self.level else None
+        # The jump from the prediction, against the placement's uncertainty: whether the
+        # geometry tells the measurement from the prediction at all, and puts it much
+        # nearer the measurement (a spike the fit barely sees is as near to both).
+        jump = z_mm[row] - predicted_mm
+        apart = float(jump @ inverse @ jump)
+        return True if apart > DISTINCT_LEVEL and apart > NEARER * off else None
 
     def _gain(self, others: BoolArray, row: int) -> FloatArray:
         key = (others.tobytes(), row)

@@ -464,7 +464,7 @@ class ArrayTracker:
         for i in range(self.n):
             if not live_rows[i]:
                 self._born[i] = self._trust_born[i] = frame
-            if updated[i]:
+            if updated[i] or started[i]:  # a filter that starts takes its measurement
                 self._last_used[i] = frame
         # The precedence of the codes: lost, then rejected, then init, then updated.
         return np.array(

@@ -582,3 +582,65 @@ def test_no_proposal_for_an_unseen_fiducial_or_a_new_interval() -> None:
     assert bank.propose(z, 0.010) is None  # a dropped frame: the covariance moves
     z[1, 2] = np.inf
     assert bank.propose(z, 0.005) is None
+
+
+# -- beyond the paper's filter: seeding, starting and damping rows (issue 14) ------------
+
+
+def test_set_motion_replaces_rates_and_keeps_the_covariance_and_earlier_results() -> None:
+    bank = FilterBank(3, WhiteJerkNoise(1e5), R_MM2, P0_DIAG)
+    rng = np.random.default_rng(11)
+    for _ in range(30):
+        bank.step(rng.normal(size=(3, 3)), 0.005)
+    before = bank.step(rng.normal(size=(3, 3)), 0.005)  # a fused step: views of the buffer
+    kept = before.velocity_mm_s.copy()
+    p_before = covariance_9(bank, 1)
+    x_other = bank.x[[0, 2]].copy()
+    v = np.array([[100.0, -50.0, 5.0]])
+    a = np.array([[1e3, 0.0, -2e3]])
+    bank.set_motion(np.array([1]), v, a)
+    np.testing.assert_array_equal(bank.x[1, :, 1], v[0])
+    np.testing.assert_array_equal(bank.x[1, :, 2], a[0])
+    np.testing.assert_array_equal(bank.x[[0, 2]], x_other)
+    np.testing.assert_array_equal(covariance_9(bank, 1), p_before)
+    np.testing.assert_array_equal(before.velocity_mm_s, kept)
+    # The next prediction moves by the given motion: p + v dt + a dt²/2.
+    p = bank.x[1, :, 0].copy()
+    result = bank.step(np.full((3, 3), np.nan), 0.005)
+    np.testing.assert_allclose(result.position_mm[1], p + v[0] * 0.005 + a[0] * 0.005**2 / 2)
+
+
+def test_start_puts_a_row_at_a_given_state_with_p0_and_it_then_filters_as_started() -> None:
+    bank = FilterBank(2, WhiteJerkNoise(1e5), R_MM2, P0_DIAG)
+    other = FilterBank(2, WhiteJerkNoise(1e5), R_MM2, P0_DIAG)
+    rng = np.random.default_rng(3)
+    z0 = rng.normal(size=(2, 3))
+    bank.step(z0, 0.005)
+    other.step(z0, 0.005)
+    state = np.array([[[1.0, 10.0, 100.0], [2.0, 20.0, 200.0], [3.0, 30.0, 300.0]]])
+    bank.reset(np.array([1]))
+    other.reset(np.array([1]))
+    bank.start(np.array([1]), state)
+    np.testing.assert_array_equal(bank.x[1], state[0])
+    np.testing.assert_array_equal(covariance_9(bank, 1), np.kron(np.eye(3), np.diag(P0_DIAG)))
+    with pytest.raises(ValueError, match="already"):
+        bank.start(np.array([0]), state)
+    # From here on it is the filter a measurement-started one would be, from that state:
+    # ``other`` starts at the same frame at the state's position and gets the rates.
+    other.step(np.vstack([np.full(3, np.nan), state[0, :, 0]]), 0.005)
+    other.set_motion(np.array([1]), state[:, :, 1], state[:, :, 2])
+    other.x[0] = bank.x[0]  # row 0 coasted in ``other``; align it
+    for _ in range(40):
+        z = rng.normal(size=(2, 3))
+        a, b = bank.step(z, 0.005), other.step(z, 0.005)
+        np.testing.assert_allclose(a.position_mm[1], b.position_mm[1], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(a.std_mm[1], b.std_mm[1], rtol=1e-12)
+
+
+def test_damp_shrinks_the_rates_of_the_rows_given_only() -> None:
+    bank = FilterBank(2, WhiteJerkNoise(1e5), R_MM2, P0_DIAG)
+    bank.step(np.zeros((2, 3)), 0.005)
+    bank.set_motion(np.array([0, 1]), np.full((2, 3), 10.0), np.full((2, 3), 100.0))
+    bank.damp(np.array([1]), 0.5, 0.25)
+    np.testing.assert_array_equal(bank.x[0, :, 1:], [[10.0, 100.0]] * 3)
+    np.testing.assert_array_equal(bank.x[1, :, 1:], [[5.0, 25.0]] * 3)

@@ -28,6 +28,17 @@ def test_gate_keeps_everything_when_most_fiducials_jump_together() -> None:
     assert not nis_gate(nis, 30.0, np.zeros(4, dtype=np.int64), 2).any()
 
 
+def test_gate_rejects_nothing_with_fewer_than_three_fiducials_seen() -> None:
+    # With one or two seen, a fiducial jumping looks like the array turning about the
+    # other: there are not two others that agree with their predictions.
+    no_runs = np.zeros(4, dtype=np.int64)
+    assert not nis_gate(np.array([2.0, 400.0, np.nan, np.nan]), 30.0, no_runs, 2).any()
+    assert not nis_gate(np.array([np.nan, 400.0, np.nan, np.nan]), 30.0, no_runs, 2).any()
+    assert nis_gate(np.array([2.0, 400.0, 1.0, np.nan]), 30.0, no_runs, 2).tolist() == [
+        False, True, False, False,
+    ]  # fmt: skip
+
+
 def test_gate_gives_up_on_a_fiducial_after_max_consecutive_frames_over() -> None:
     nis = np.array([2.0, 400.0, 1.0, np.nan])
     assert nis_gate(nis, 30.0, np.array([0, 1, 0, 0]), 2)[1]
