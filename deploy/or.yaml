@@ -10,9 +10,10 @@
 
 filter:
   # Process-noise model. `adaptive` (default): the paper's filter while the array is
-  # still, a white-jerk filter while it moves, switched once per array from the
-  # innovations of all its fiducials. `paper`: exactly the paper (deploy/paper.yaml).
-  # `white_jerk`: one white-jerk filter with q_jerk_mm2_s5. Default adaptive.
+  # still, a white-jerk filter while it moves and a far faster one past that, chosen
+  # once per array from the innovations of all its fiducials. `paper`: exactly the
+  # paper (deploy/paper.yaml). `white_jerk`: one white-jerk filter with q_jerk_mm2_s5.
+  # Default adaptive.
   model: adaptive
   # The paper's Q = q·I per axis block [p, v, a] (mm², (mm/s)², (mm/s²)²); used by
   # `paper` and by `adaptive` while still. Default 1.0e-6.
@@ -39,15 +40,45 @@ filter:
     # model's fiducials (about 2.3 when still; 3 degrees of freedom) exceeds this.
     # Dimensionless. Default 6.0.
     enter_nis: 6.0
-    # Weight of the newest frame in that NIS average (EWMA), 0 < w ≤ 1. Default 0.3.
+    # Weight of the newest frame in that NIS average (EWMA), and in the moving
+    # model's (for the fast one), 0 < w ≤ 1. Default 0.3.
     smoothing: 0.3
-    # Back to still once the moving model's median fiducial speed stays below this,
-    # mm/s, ...  Default 5.0.
+    # ... or when the still model's innovations lose their whiteness: the median
+    # over fiducials of their lag-one autocorrelation exceeds this (about 0 ± 0.07
+    # when still, whatever the noise; a drift the paper's Q lags pushes it towards
+    # 1). Dimensionless, 0 < ρ < 1. Default 0.4.
+    lag_level: 0.4
+    # Weight of the newest frame in that autocorrelation (EWMA), 0 < w ≤ 1; 0.1
+    # averages over about 20 frames. Default 0.1.
+    lag_smoothing: 0.1
+    # The still model is restarted once the moving model's median fiducial speed
+    # stays below this, mm/s, ...  Default 5.0.
     still_speed_mm_s: 5.0
     # ... for this many frames. Default 20.
     still_frames: 20
-    # Frames the restarted still model runs before its output is used. Default 60.
+    # Frames the restarted still model runs before its output is used (then only
+    # if its innovations say still, and it holds every fiducial). Default 60.
     settle_frames: 60
+    # White-jerk spectral density of the fast model, mm²/s⁵: for motion past the
+    # moving model (metres per second, tens of m/s²). null = no fast model.
+    # Default 1.0e8.
+    fast_q_jerk_mm2_s5: 1.0e8
+    # The fast model is the output while the moving model's smoothed, trimmed mean
+    # NIS exceeds this (its predictions miss persistently). Dimensionless.
+    # Default 12.0.
+    fast_enter_nis: 12.0
+    # ... until it falls below this; the fast model runs only while that NIS is
+    # above it (or it is the output). Dimensionless. Default 4.0.
+    fast_exit_nis: 4.0
+    # Frames the fast model runs after it starts (from the moving model's
+    # estimates) before it may be the output. Default 1.
+    fast_warmup_frames: 1
+    # A fiducial that is not seen coasts; in the moving and fast models its
+    # velocity decays with this time constant, s, ... Default 0.5.
+    coast_velocity_s: 0.5
+    # ... and its acceleration with this one, s (a constant acceleration carried
+    # through a gap runs away: 200 mm in 15 frames at 0.5 m/s). Default 0.05.
+    coast_accel_s: 0.05
 
   gate:
     # Reject single-frame spikes (a cover being placed or removed). null = on for
@@ -59,6 +90,12 @@ filter:
     # Never reject a fiducial more than this many frames in a row: a lasting step is
     # for the occlusion tests. Default 2.
     max_consecutive: 2
+    # A fiducial seen again after a gap is not judged by its coasted prediction
+    # alone: it restarts at its measurement (with its array's motion), trusted at
+    # once where the other fiducials' rigid fit vouches for it, rejected where that
+    # fit refutes it; and a fiducial the fit vouches for is not rejected as a spike.
+    # false = every fiducial judged by its own prediction. Default true.
+    reacquire: true
 
   occlusion:
     # Occlusion tests, pose and reconstruction, for arrays listed under `arrays`.
