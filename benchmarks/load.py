@@ -5,8 +5,8 @@
     python benchmarks/load.py flood EP [--array flood]     # one array, as fast as possible
 
 ``slow-subscriber`` is a UI that subscribes to ``kf/**`` and sleeps in every callback,
-so its link fills; ``flood`` publishes valid RawFrames of one array (seq +1, t_ns +5 µs)
-as fast as one Python thread can (tens of thousands per second). Each prints ``ready``.
+so its link fills; ``flood`` publishes valid RawFrames of one array (seq +1, t_ns its send
+time) as fast as one Python thread can (tens of thousands per second). Each prints ``ready``.
 """
 
 from __future__ import annotations
@@ -42,12 +42,14 @@ def main() -> int:
             print("ready", flush=True)
             stop.wait()
             return 0
-        put = bus.publisher(stream_key("kf", "raw", "bench", args.array))
+        # BLOCK: the flood loses nothing on its own link (a seq gap of tens of thousands
+        # would be refused as implausible); the service's ingest sets its pace.
+        put = bus.publisher(stream_key("kf", "raw", "bench", args.array), drop_when_congested=False)
         fiducials = [RawFiducial(i, (10.0 * i, 0.0, 1000.0)) for i in range(1, 5)]
-        t0, seq = time.time_ns(), 0
+        seq = 0
         print("ready", flush=True)
         while not stop.is_set():
-            put(encode(RawFrame(seq=seq, t_ns=t0 + seq * 5_000, fiducials=fiducials)))
+            put(encode(RawFrame(seq=seq, t_ns=time.time_ns(), fiducials=fiducials)))
             seq += 1
     return 0
 

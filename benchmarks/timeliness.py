@@ -104,7 +104,8 @@ def main() -> int:
         ("flood beside 4 arrays", 4, ("flood",)),
     ]
     print(f"# {args.repeats} × {args.duration:g} s per target and condition; 200 fps, 4 fiducials")
-    print("\n| condition | arrays | target | p50 age ms | p99 age ms | lost | shed | overload raised |")
+    print("\n| condition | arrays | target | p50 age ms | p99 age ms | lost | shed"
+          " | overload raised |")  # fmt: skip
     print("|---|---:|---|---:|---:|---:|---:|---:|")
     try:
         for name, n_arrays, load in conditions:
@@ -119,9 +120,9 @@ def main() -> int:
                         runs.append(drive(target, n_arrays, 200.0, args.duration, False))
                     if target is service:
                         shed += metric(metrics_url, "kf_frames_shed_total") - before[0]
-                        raised += metric(
-                            metrics_url, 'kf_alerts_total{kind="overload"}'
-                        ) - before[1]
+                        raised += (
+                            metric(metrics_url, 'kf_alerts_total{kind="overload"}') - before[1]
+                        )
                 p50 = statistics.median(r.percentile(0.50) for r in runs)
                 p99 = statistics.median(r.percentile(0.99) for r in runs)
                 lost = sum(r.sent - r.received for r in runs)
@@ -129,7 +130,8 @@ def main() -> int:
                 shed_text = f"{shed:.0f}" if target is service else "—"
                 raised_text = f"{raised:.0f}" if target is service else "—"
                 print(f"| {name} | {n_arrays} | {target.name} | {p50 * 1e3:.1f} | "
-                      f"{p99 * 1e3:.1f} | {lost} of {sent} | {shed_text} | {raised_text} |")  # fmt: skip
+                      f"{p99 * 1e3:.1f} | {lost} of {sent} | {shed_text} "
+                      f"| {raised_text} |")  # fmt: skip
                 time.sleep(1.0)  # a relay's backlog drains before the next run
     finally:
         service.stop()

@@ -94,8 +94,8 @@ class _Stream:
     pipeline: ArrayPipeline
     publish: _LazyPublisher
     counts: StreamCounts
-    #: Frames taken but shed for their age since the last one given to the pipeline.
-    shed_late: int = 0
+    #: Frames shed since the last frame the pipeline accepted (they are in its seq gap).
+    shed_pending: int = 0
 
 
 class Service:
@@ -197,11 +197,12 @@ class Service:
         stream: _Stream | None = inbox.stream
         now_ns = self._clock()
         if stream is not None and taken.shed:
+            stream.shed_pending += taken.shed
             self._publish_alerts(stream, stream.pipeline.on_shed(now_ns, taken.shed))
         if now_ns - taken.arrival_ns > self._max_age_ns:
             counts.shed_late += 1
             if stream is not None:
-                stream.shed_late += 1
+                stream.shed_pending += 1
                 self._publish_alerts(stream, stream.pipeline.on_shed(now_ns, 1))
             return
         try:
@@ -213,9 +214,7 @@ class Service:
             return
         if stream is None:
             stream = self._new_stream(inbox)
-        outcome = stream.pipeline.on_frame(
-            frame, taken.arrival_ns, shed=taken.shed + stream.shed_late
-        )
+        outcome = stream.pipeline.on_frame(frame, taken.arrival_ns, shed=stream.shed_pending)
         if outcome.rejected is not None:
             rejected = outcome.rejected
             self._refused(counts, rejected.reason, inbox.key, rejected.detail)
@@ -226,7 +225,7 @@ class Service:
             inbox.stream = stream
             self._streams[inbox.key] = stream
             self._events.info("tracking", f"tracking {inbox.tracker}/{inbox.array}")
-        stream.shed_late = 0
+        stream.shed_pending = 0
         self.metrics.count_dropped(outcome.dropped)
         if outcome.restarted:
             self.metrics.stream_restarts.inc()
@@ -241,14 +240,16 @@ class Service:
             )
         assert outcome.filtered is not None
         alerts = outcome.alerts
+        t_pub_ns = time.time_ns()
+        payload = encode(msgspec.structs.replace(outcome.filtered, t_pub_ns=t_pub_ns))
+        # The age bound is checked at the last moment before the put.
         if self._clock() - taken.arrival_ns > self._max_age_ns:
             # The step itself took the frame past its bound: not published (the filter
             # keeps what it learned from it).
             counts.shed_late += 1
             alerts = alerts + stream.pipeline.on_shed(self._clock(), 1)
         else:
-            t_pub_ns = time.time_ns()
-            stream.publish(encode(msgspec.structs.replace(outcome.filtered, t_pub_ns=t_pub_ns)))
+            stream.publish(payload)
             counts.published += 1
             counts.processing.observe((self._clock() - taken.arrival_ns) * 1e-9)
             counts.latency.observe((t_pub_ns - frame.t_ns) * 1e-9)
@@ -341,10 +342,10 @@ class Service:
         del self._streams[inbox.key]
         silent_s = (now_ns - inbox.last_arrival_ns) * 1e-9
         self._publish_alerts(
-            stream, stream.pipeline.forget(f"stream dropped after {silent_s:.0f} s of silence")
+            stream, stream.pipeline.forget(f"stream dropped after {silent_s:.1f} s of silence")
         )
         stream.publish.close()
-        self._events.info("forgot", f"forgot {inbox.key}: silent for {silent_s:.0f} s")
+        self._events.info("forgot", f"forgot {inbox.key}: silent for {silent_s:.1f} s")
 
     def _answer_queries(self, now_ns: int) -> None:
         """Answer waiting state queries, at most ``limits.state_replies_per_s``."""

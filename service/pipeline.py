@@ -145,7 +145,7 @@ class ArrayPipeline:
             outcome.rejected = rejected
             return outcome
         try:
-            gap = self._check_sequence(frame, arrival_ns)
+            gap = self._check_sequence(frame, arrival_ns, shed)
         except FrameRejectedError as rejected:
             if not self._believe_after_rejection(frame):
                 outcome.rejected = rejected
@@ -265,8 +265,12 @@ class ArrayPipeline:
         self._resync = (count + 1 if follows else 1, frame.seq, frame.t_ns)
         return self._resync[0] >= RESYNC_FRAMES
 
-    def _check_sequence(self, frame: RawFrame, arrival_ns: int) -> int | None:
-        """Frames skipped before this one, None for a tracker restart; or raise."""
+    def _check_sequence(self, frame: RawFrame, arrival_ns: int, shed: int) -> int | None:
+        """Frames skipped before this one, None for a tracker restart; or raise.
+
+        ``shed`` frames of the gap were received and shed by the service itself: they
+        do not make a jump implausible.
+        """
         if self.last_seq < 0:
             return 0
         if frame.seq == self.last_seq:
@@ -284,7 +288,7 @@ class ArrayPipeline:
                 "invalid", f"t_ns {capture_gap_s:.0f} s ahead, after {arrival_gap_s:.1f} s"
             )
         skipped = frame.seq - self.last_seq - 1
-        if skipped > max(MIN_PLAUSIBLE_GAP, MAX_FRAME_RATE_HZ * capture_gap_s):
+        if skipped - shed > max(MIN_PLAUSIBLE_GAP, MAX_FRAME_RATE_HZ * capture_gap_s):
             raise FrameRejectedError(
                 "invalid", f"seq jumps by {skipped + 1} in {capture_gap_s:.3f} s"
             )

@@ -8,6 +8,7 @@ does not exit within 5 s) when the test ends.
 from __future__ import annotations
 
 import os
+import selectors
 import shutil
 import signal
 import subprocess
@@ -121,8 +122,14 @@ def send_in_lockstep(
         assert answered, f"no answer within {timeout_s} s"
 
 
-def start_service(tmp_path: Path, yaml_text: str = "", *extra_args: str) -> RunningService:
-    """Start ``kf-service`` on loopback and wait until it answers on metrics and bus."""
+def start_service(
+    tmp_path: Path, yaml_text: str = "", *extra_args: str, listen: bool = True, wait: bool = True
+) -> RunningService:
+    """Start ``kf-service`` on loopback and wait until it answers on metrics and bus.
+
+    ``listen=False`` for a client of a router (``extra_args`` connect it); ``wait=False``
+    returns at once (the caller waits for what it expects).
+    """
     config_path = tmp_path / f"kf-{len(list(tmp_path.glob('kf-*.yaml')))}.yaml"
     config_path.write_text(yaml_text or "{}\n")
     port, metrics_port = free_port(), free_port()
@@ -132,7 +139,8 @@ def start_service(tmp_path: Path, yaml_text: str = "", *extra_args: str) -> Runn
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with stderr_path.open("w") as stderr_file:  # the child keeps its own copy
         proc = subprocess.Popen(
-            [*command("kf-service"), "--config", str(config_path), "--listen", endpoint,
+            [*command("kf-service"), "--config", str(config_path),
+             *(["--listen", endpoint] if listen else []),
              "--metrics-port", str(metrics_port), "--instance", instance, *extra_args],
             stdout=subprocess.DEVNULL,
             stderr=stderr_file,
@@ -153,6 +161,8 @@ def start_service(tmp_path: Path, yaml_text: str = "", *extra_args: str) -> Runn
             return True
         return "ready:" in service.log()
 
+    if not wait:
+        return service
     wait_until(ready, timeout_s=15.0)
     if proc.poll() is not None or "ready:" not in service.log():
         service.stop()
@@ -165,14 +175,82 @@ def start_kf_service(tmp_path: Path) -> Iterator[Callable[..., RunningService]]:
     """A factory: ``start_kf_service(yaml_text="", *extra_args)``; all stopped at the end."""
     started: list[RunningService] = []
 
-    def start(yaml_text: str = "", *extra_args: str) -> RunningService:
-        service = start_service(tmp_path, yaml_text, *extra_args)
+    def start(
+        yaml_text: str = "", *extra_args: str, listen: bool = True, wait: bool = True
+    ) -> RunningService:
+        service = start_service(tmp_path, yaml_text, *extra_args, listen=listen, wait=wait)
         started.append(service)
         return service
 
     yield start
     for service in started:
         service.stop()
+
+
+@dataclass
+class RunningRouter:
+    """A ``kf-router`` subprocess on a loopback TCP port (no TLS: for bus-fault tests)."""
+
+    config_path: Path
+    port: int
+    proc: subprocess.Popen[str] | None = None
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def start(self) -> None:
+        """Start the router and wait for its ``ready`` (15 s at most)."""
+        self.config_path.write_text(
+            "{ mode: 'router', listen: { endpoints: ['" + self.endpoint + "'] },\n"
+            "  scouting: { multicast: { enabled: false }, gossip: { enabled: false } } }\n"
+        )
+        proc = subprocess.Popen(
+            [*command("kf-router"), "--config", str(self.config_path)],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        self.proc = proc
+        assert proc.stdout is not None
+        ready = selectors.DefaultSelector()
+        ready.register(proc.stdout, selectors.EVENT_READ)
+        assert ready.select(timeout=15.0), "kf-router printed nothing in 15 s"
+        line = proc.stdout.readline()
+        assert line.strip() == "ready", line
+
+    def kill(self) -> None:
+        """SIGKILL the router (a crash: its sockets close at once)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=5)
+        self._close()
+
+    def stop(self) -> None:
+        """SIGTERM the router and wait (SIGKILL after 5 s)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self._close()
+
+    def _close(self) -> None:
+        if self.proc is not None and self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+
+@pytest.fixture
+def router(tmp_path: Path) -> Iterator[RunningRouter]:
+    """A kf-router on a free loopback port, started; stopped at the end."""
+    running = RunningRouter(tmp_path / "router.json5", free_port())
+    running.start()
+    yield running
+    running.stop()
+
+
+def client_bus(endpoint: str) -> Bus:
+    """A Zenoh client session of the router at ``endpoint`` (a tracker, a UI)."""
+    return Bus(BusSettings(mode="client", connect=(endpoint,), multicast_scouting=False))
 
 
 @pytest.fixture

@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import threading
 import time
+from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
@@ -214,3 +215,31 @@ def test_a_bad_value_fails_before_anything_opens(tmp_path: Path) -> None:
     assert f"{config}: filter.r_mm2.1:" in result.stderr
     assert f"{config}: metrics.port:" in result.stderr
     assert "ready" not in result.stderr
+
+
+def test_a_ui_that_joins_late_learns_the_active_alerts_within_repeat_s(
+    start_kf_service: Callable[..., RunningService],
+) -> None:
+    service = start_kf_service("alerts:\n  repeat_s: 0.5\n")
+    listener = Listener(service)
+    put = listener.bus.publisher(stream_key("kf", "raw", "cam", "femur"), drop_when_congested=False)
+    t0 = time.time_ns()
+    both = {1: (0.0, 0.0, 1000.0), 2: (30.0, 0.0, 1000.0)}
+    gone: dict[int, tuple[float, float, float] | None] = {1: (0.0, 0.0, 1000.0), 2: None}
+    frames = [raw(0, t0, both)] + [raw(k, t0, gone) for k in range(1, 4)]
+    send_in_lockstep(put, frames, lambda: len(listener.filtered))
+    # The stream stops: missing (fiducial 2) and stale (the array) are active now.
+    assert wait_until(lambda: {a.kind for _, a in listener.edges()} == {"missing", "stale"}, 2.0)
+    late = Listener(service)  # a UI that missed both edges
+    joined = time.monotonic()
+    assert wait_until(lambda: {a.kind for _, a in late.alerts} == {"missing", "stale"}, 2.0)
+    assert time.monotonic() - joined < 0.5 + 0.5  # within repeat_s (and its tick)
+    assert all(a.repeat and a.active for _, a in late.alerts)
+    assert {(key, a.fiducial) for key, a in late.alerts} == {
+        ("kf/alerts/cam/femur/2", 2), ("kf/alerts/cam/femur", None)
+    }
+    # Repeats are not counted as raised alerts.
+    assert service.sample("kf_alerts_total", 'kind="missing"') == 1
+    assert service.sample("kf_active_alerts", 'kind="missing"') == 1
+    late.close()
+    listener.close()

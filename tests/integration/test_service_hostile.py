@@ -8,10 +8,13 @@ import math
 import random
 import threading
 import time
+from collections.abc import Callable
 
-from kf_service.wire import FILTERED_DECODER, RawFiducial, RawFrame, encode
+import zenoh
 
-from .conftest import RunningService, wait_until
+from kf_service.wire import FILTERED_DECODER, STATE_DECODER, RawFiducial, RawFrame, encode
+
+from .conftest import RunningService, send_in_lockstep, wait_until
 
 N_PAYLOADS = 10_500
 SEED = 20261214
@@ -139,3 +142,125 @@ def test_hostile_stream_is_counted_and_never_crashes(kf_service: RunningService)
     assert kf_service.stop() == 0
     log_lines = [line for line in kf_service.log().splitlines() if "WARNING" in line]
     assert len(log_lines) < 20  # rate-limited: one per reason per 10 s
+
+
+def test_payload_limits_refuse_big_frames_and_the_link_stays_up(
+    kf_service: RunningService,
+) -> None:
+    heard: list[int] = []
+    with kf_service.client() as bus:
+        bus.subscribe("kf/filtered/**", lambda _k, p: heard.append(FILTERED_DECODER.decode(p).seq))
+        put = bus.publisher("kf/raw/cam/femur", drop_when_congested=False)
+        time.sleep(0.3)
+        t0 = time.time_ns()
+        good = [RawFiducial(1, (0.0, 0.0, 1000.0))]
+        first = encode(RawFrame(seq=0, t_ns=t0, fiducials=good))
+        send_in_lockstep(put, [first], lambda: len(heard))
+        # 70 kB of valid JSON: over limits.max_payload_bytes, refused before decoding.
+        padding = [RawFiducial(1, (0.0, 0.0, 1000.0))] + [RawFiducial(i) for i in range(2, 3000)]
+        big = encode(RawFrame(seq=1, t_ns=t0 + 5_000_000, fiducials=padding))
+        assert 65_536 < len(big) < 65_536 + 4096 + 65_536
+        send_in_lockstep(put, [big], kf_service.handled)
+        assert kf_service.sample("kf_frames_rejected_total", 'reason="malformed"') == 1
+        # 2 MB, twice: past Zenoh's own limit (a little above ours). Zenoh 1.10.2 drops
+        # the first such message of a link before the service sees it (uncounted), and
+        # lets later ones through (measured: docs/benchmarks.md); the service's own check
+        # then refuses them before decoding. Either way the link stays up.
+        huge = b"[" + b" " * 2_000_000 + b"]"
+        put(huge)
+        put(huge)
+        frames = [encode(RawFrame(seq=k, t_ns=t0 + k * 5_000_000, fiducials=good)) for k in (2, 3)]
+        send_in_lockstep(put, frames, lambda: len(heard))
+    assert heard == [0, 2, 3]
+    received = kf_service.sample("kf_frames_received_total")
+    assert 4 <= received <= 6
+    assert kf_service.sample("kf_frames_rejected_total", 'reason="malformed"') == received - 3
+    assert kf_service.sample("kf_frames_published_total") == 3
+    assert "payload of" in kf_service.log()
+
+
+def test_stream_churn_undeclares_the_publishers_of_dropped_streams(
+    start_kf_service: Callable[..., RunningService],
+) -> None:
+    live = 100
+    service = start_kf_service(f"limits:\n  max_streams: {live}\n  forget_after_s: 0.2\n")
+    good = [RawFiducial(1, (0.0, 0.0, 1000.0))]
+    with service.client() as bus:
+        for round_ in range(10):  # 1,000 distinct names, at most `live` at once
+            for i in range(live):
+                frame = encode(RawFrame(0, time.time_ns(), good))
+                # BLOCK: the test's own link must not drop a burst of first frames
+                bus.session.put(
+                    f"kf/raw/churn/a{round_}x{i}", frame,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )  # fmt: skip
+                time.sleep(0.001)  # a stream's first frame costs a new filter: pace them
+            assert wait_until(lambda: service.handled() >= (round_ + 1) * live, 10.0)  # noqa: B023
+            time.sleep(0.25)  # the round falls silent: the next may take its places
+    assert service.sample("kf_frames_received_total") == 10 * live
+    assert service.sample("kf_frames_rejected_total", 'reason="invalid"') == 0
+    # Streams dropped from the table took their publishers and series with them.
+    service.metrics()  # (a scrape: the gauges refresh every 0.5 s meanwhile)
+    time.sleep(0.6)
+    arrays = service.sample("kf_arrays")
+    assert 0 < arrays <= live
+    assert service.sample("kf_open_publishers") == arrays
+    series = [line for line in service.metrics().splitlines()
+              if line.startswith("kf_stream_frames_received_total{")]  # fmt: skip
+    assert len(series) <= live
+    assert service.log().count("forgot ") <= 25  # rate-limited
+
+
+def test_ten_thousand_restarts_print_a_bounded_log(kf_service: RunningService) -> None:
+    with kf_service.client() as bus:
+        put = bus.publisher("kf/raw/cam/flaky", drop_when_congested=False)
+        t_ns = time.time_ns()
+        one = [RawFiducial(1, (0.0, 0.0, 1000.0))]
+        for k in range(20_000):  # seq 0, 1, 0, 1, ... with t_ns always later: restarts
+            t_ns += 5_000_000
+            put(encode(RawFrame(seq=k % 2, t_ns=t_ns, fiducials=one)))
+            if k % 20 == 19:
+                time.sleep(0.002)
+        assert wait_until(lambda: kf_service.handled() == 20_000, 20.0)
+    restarts = kf_service.sample("kf_stream_restarts_total")
+    assert restarts > 200  # hundreds at least (frames that overtook each other were shed)
+    assert len(kf_service.log().splitlines()) <= 100
+
+
+def test_a_query_flood_neither_starves_frames_nor_grows_the_reply(
+    start_kf_service: Callable[..., RunningService],
+) -> None:
+    service = start_kf_service("limits:\n  state_max_arrays: 3\n  state_replies_per_s: 20\n")
+    heard: list[int] = []
+    with service.client() as bus:
+        bus.subscribe("kf/filtered/**", lambda _k, _p: heard.append(1))
+        puts = [bus.publisher(f"kf/raw/cam/a{i}") for i in range(5)]
+        time.sleep(0.3)
+        replies: list[bytes] = []
+        stop = threading.Event()
+
+        def ask() -> None:
+            while not stop.is_set():
+                replies.extend(bus.query(f"kf/service/{service.instance}/state", 0.05))
+
+        askers = [threading.Thread(target=ask) for _ in range(8)]
+        for asker in askers:
+            asker.start()
+        t0, one = time.time_ns(), [RawFiducial(1, (0.0, 0.0, 1000.0))]
+        start = time.monotonic()
+        for k in range(400):  # 5 arrays × 200 fps for 2 s while 8 threads keep asking
+            for put in puts:
+                put(encode(RawFrame(seq=k, t_ns=t0 + k * 5_000_000, fiducials=one)))
+            pause = start + (k + 1) * 0.005 - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+        stop.set()
+        for asker in askers:
+            asker.join(timeout=5)
+        time.sleep(0.2)
+    elapsed_s = time.monotonic() - start
+    answered = service.sample("kf_state_replies_total")
+    assert 0 < answered <= 20 * elapsed_s + 20  # the rate holds, plus a burst
+    assert len(heard) >= 0.9 * 5 * 400  # frames went on being published
+    last = STATE_DECODER.decode(replies[-1])
+    assert len(last.arrays) == 3 and last.arrays_total == 5  # bounded, and says so
