@@ -383,9 +383,7 @@ class MotionAdaptiveFilter:
             self._settled = -1  # must be restarted before it is trusted again
             return
         if self.moving and self._settled >= s.settle_frames:
-            # Not while the restarted still bank lacks a fiducial the moving one holds
-            # (not seen since the restart): it would be published as lost.
-            self.moving = bool((self.moving_bank.initialised & ~self.still.initialised).any())
+            self.moving = False
 
     def _decide_fast(self, moving: StepResult, fast: StepResult | None) -> None:
         """Moving or fast (``self.fast``) from the moving bank's innovations, and whether
