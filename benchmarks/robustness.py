@@ -19,8 +19,9 @@ Prints one table (median and worst over seeds where it says so):
 * the ``drift`` scenario (1–5 mm/s, 70 fps, 0.02 mm noise) and a 3 mm/s drift, and the
   distance from the measurements at other noise levels, with that of the truth itself.
 
-Run: ``.venv/bin/python benchmarks/robustness.py [--seeds N]`` (default 3, at least 10
-for the paper data and the fast streams; about 3 minutes on an idle 2-core machine).
+Run: ``.venv/bin/python benchmarks/robustness.py [--seeds N] [--fast-seeds M]`` (default
+3, at least 10 for the paper data; 10 fast streams; about 2 minutes on an idle 2-core
+machine).
 """
 
 from __future__ import annotations
@@ -350,6 +351,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3, help="seeds per case (default 3)")
     parser.add_argument("--nominal-s", type=float, default=60.0, help="nominal stream length")
+    parser.add_argument(
+        "--fast-seeds", type=int, default=10, help="60 s fast streams per band (default 10)"
+    )
     args = parser.parse_args()
     seeds = range(args.seeds)
     t0 = time.perf_counter()
@@ -507,7 +511,7 @@ def main() -> None:
             rms.append(float(np.sqrt((e[ok[BURN_IN:]] ** 2).mean())))
         rows.append(("dropout, default + geometry", f"RMS {np.median(rms):.3f} mm"))
 
-    rows.extend(fast_rows(range(max(args.seeds, 10))))
+    rows.extend(fast_rows(range(args.fast_seeds)))
     rows.extend(drift_rows(seeds))
 
     # Step time: the default tracker with geometry against a bare FilterBank, same run.
