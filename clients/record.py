@@ -31,6 +31,8 @@ from .recording import (
     write_rows,
 )
 
+#: What kf-record can record: the four streams, and the tool definitions.
+RECORDABLE = (*STREAMS, "geometry")
 Message = tuple[str, str, bytes, int]
 #: Ends the writer after everything queued before it.
 _STOP: Message = ("", "", b"", -1)
@@ -58,9 +60,9 @@ class Recorder:
         self.commit_interval_s = commit_interval_s
         self.batch_max = batch_max
         self.builder = RowBuilder.for_connection(conn, prefix)
-        self.written = dict.fromkeys(STREAMS, 0)
+        self.written = dict.fromkeys(RECORDABLE, 0)
         self.undecodable = 0
-        self.dropped = dict.fromkeys(STREAMS, 0)
+        self.dropped = dict.fromkeys(RECORDABLE, 0)
         self.commits = 0
         self.error: BaseException | None = None
         self._drop_lock = threading.Lock()
@@ -149,9 +151,10 @@ class Recorder:
         for row in rows.frames:
             self.written[str(row[0])] += 1
         self.written["alerts"] += len(rows.alerts)
+        self.written["geometry"] += len(rows.tools)
 
     def _write_one_by_one(self, batch: list[Message]) -> Rows:
-        written = Rows([], [], [], [])
+        written = Rows([], [], [], [], [])
         for message in batch:
             rows = self.builder.build([message])
             try:
@@ -160,12 +163,13 @@ class Recorder:
                 stream, key, payload, recv_ns = message
                 safe_key = key.encode("utf-8", "backslashreplace").decode("utf-8")
                 rows = Rows(
-                    [], [], [], [(stream, safe_key, recv_ns, f"not storable: {exc}", payload)]
+                    [], [], [], [(stream, safe_key, recv_ns, f"not storable: {exc}", payload)], []
                 )
                 write_rows(self.conn, rows)
             written.frames += rows.frames
             written.alerts += rows.alerts
             written.undecodable += rows.undecodable
+            written.tools += rows.tools
         return written
 
     def status_line(self) -> str:
@@ -181,14 +185,15 @@ def build_parser() -> argparse.ArgumentParser:
     """The command line of ``kf-record``."""
     parser = argparse.ArgumentParser(
         prog="kf-record",
-        description="Record kf-service streams (raw, truth, filtered, alerts) into SQLite.",
+        description="Record kf-service streams (raw, truth, filtered, alerts, geometry) into"
+        " SQLite.",
     )
     parser.add_argument("--out", type=Path, required=True, metavar="FILE.db", help="recording")
     parser.add_argument("--prefix", default=DEFAULT_PREFIX, help="key prefix (default kf)")
     parser.add_argument(
         "--streams",
-        default=",".join(STREAMS),
-        help="comma-separated streams to record (default raw,truth,filtered,alerts)",
+        default=",".join(RECORDABLE),
+        help="comma-separated streams to record (default raw,truth,filtered,alerts,geometry)",
     )
     parser.add_argument(
         "--queue-size", type=int, default=100_000, help="messages held before dropping"
@@ -202,9 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _parse_streams(text: str) -> list[str]:
     streams = [s.strip() for s in text.split(",") if s.strip()]
-    unknown = [s for s in streams if s not in STREAMS]
+    unknown = [s for s in streams if s not in RECORDABLE]
     if unknown or not streams:
-        raise ValueError(f"--streams: choose from {','.join(STREAMS)} (got {text!r})")
+        raise ValueError(f"--streams: choose from {','.join(RECORDABLE)} (got {text!r})")
     return list(dict.fromkeys(streams))
 
 
@@ -241,6 +246,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     for stream in streams:
         bus.subscribe(f"{args.prefix}/{stream}/**", recorder.on_message(stream))
+    if "geometry" in streams:  # and the definitions published before we started
+        bus.ask(f"{args.prefix}/geometry/**", recorder.on_message("geometry"))
     print(f"kf-record: recording {','.join(streams)} to {args.out}", file=sys.stderr, flush=True)
     next_progress = time.monotonic() + args.progress_s
     while not stop.wait(0.2) and recorder.alive:

@@ -9,6 +9,8 @@ described for people (and plain SQL) in ``docs/recording.md``. Tables:
 - ``fiducials``: one row per fiducial per frame (``frame`` = ``frames.id``); NULL x/y/z
   when not seen (raw/truth) or lost (filtered); ``status`` is NULL for raw and truth.
 - ``alerts``: one row per alert message.
+- ``tools``: the tool definitions heard (``{prefix}/geometry/...``): tracker, array,
+  receive time and the exact bytes, so that a replay gives a service the same geometry.
 - ``undecodable``: messages that arrived but were not contract messages (key and bytes
   kept, with the decoder's reason), so nothing that arrived is lost and ``frames``
   holds only rows a replay can trust.
@@ -32,6 +34,7 @@ from kf_service.wire import (
     ALERT_DECODER,
     FILTERED_DECODER,
     RAW_DECODER,
+    TOOL_DECODER,
     KeyExpressionError,
     parse_stream_key,
 )
@@ -56,6 +59,10 @@ CREATE TABLE IF NOT EXISTS alerts (
     tracker TEXT NOT NULL, array TEXT NOT NULL, fiducial INTEGER, seq INTEGER NOT NULL,
     t_ns INTEGER NOT NULL, kind TEXT NOT NULL, active INTEGER NOT NULL, severity TEXT,
     value REAL, message TEXT, recv_ns INTEGER NOT NULL
+);
+CREATE TABLE IF NOT EXISTS tools (
+    tracker TEXT NOT NULL, array TEXT NOT NULL, recv_ns INTEGER NOT NULL,
+    payload BLOB NOT NULL
 );
 CREATE TABLE IF NOT EXISTS undecodable (
     stream TEXT NOT NULL, key TEXT NOT NULL, recv_ns INTEGER NOT NULL, error TEXT,
@@ -129,6 +136,7 @@ class Rows:
     fiducials: list[tuple[object, ...]]
     alerts: list[tuple[object, ...]]
     undecodable: list[tuple[object, ...]]
+    tools: list[tuple[object, ...]]
 
 
 def _alert_key(prefix: str, key: str) -> tuple[str, str, int | None]:
@@ -161,7 +169,7 @@ class RowBuilder:
 
     def build(self, messages: Sequence[tuple[str, str, bytes, int]]) -> Rows:
         """The rows of ``messages``; a message that does not decode goes to ``undecodable``."""
-        rows = Rows([], [], [], [])
+        rows = Rows([], [], [], [], [])
         for stream, key, payload, recv_ns in messages:
             try:
                 self._add(rows, stream, key, payload, recv_ns)
@@ -170,6 +178,11 @@ class RowBuilder:
         return rows
 
     def _add(self, rows: Rows, stream: str, key: str, payload: bytes, recv_ns: int) -> None:
+        if stream == "geometry":
+            tracker, array = parse_stream_key(self.prefix, stream, key)
+            TOOL_DECODER.decode(payload)  # a contract message, or undecodable
+            rows.tools.append((tracker, array, recv_ns, payload))
+            return
         if stream == "alerts":
             tracker, array, key_fiducial = _alert_key(self.prefix, key)
             alert = ALERT_DECODER.decode(payload)
@@ -218,6 +231,7 @@ def write_rows(conn: sqlite3.Connection, rows: Rows) -> None:
         conn.executemany("INSERT INTO fiducials VALUES (?,?,?,?,?,?,?,?,?,?)", rows.fiducials)
         conn.executemany("INSERT INTO alerts VALUES (?,?,?,?,?,?,?,?,?,?,?)", rows.alerts)
         conn.executemany("INSERT INTO undecodable VALUES (?,?,?,?,?)", rows.undecodable)
+        conn.executemany("INSERT INTO tools VALUES (?,?,?,?)", rows.tools)
 
 
 # -- reading -----------------------------------------------------------------------------

@@ -22,30 +22,32 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from functools import partial
 
 import msgspec
 
-from . import __version__
 from .assembly import build_tracker
 from .config import LoadedConfig
 from .ingest import Inbox, Ingest, Taken
 from .pipeline import ArrayPipeline
 from .ratelimit import RateLimitedLog
+from .state import ReplyBudget, service_state
+from .streams import Stream, StreamPublisher
 from .telemetry import Metrics, StreamCounts
-from .transport import Bus, Publisher, QueryInbox
+from .tools import ToolBook
+from .transport import Bus, QueryInbox
 from .wire import (
     RAW_DECODER,
-    ActiveAlert,
     Alert,
+    KeyExpressionError,
     RejectReason,
     ServiceState,
     alert_key,
     encode,
     liveliness_key,
+    parse_stream_key,
     state_key,
     stream_key,
 )
@@ -54,48 +56,13 @@ log = logging.getLogger("kf_service")
 
 #: Queries on the state key held for the worker at most (Zenoh's ring drops the oldest).
 QUERY_RING = 16
+#: Tool definitions waiting for the worker at most (the oldest are dropped beyond).
+TOOL_QUEUE = 256
 #: How often the gauges are refreshed, s.
 GAUGE_PERIOD_S = 0.5
 #: Lines per window (10 s) that a kind of normal event may log: alert edges, restarts,
 #: new streams. A stream that restarts 10,000 times prints a handful of lines.
 LOG_BURST = 20
-
-
-class _LazyPublisher:
-    """A stream's publisher, declared at its first put (a stream whose first frame is
-    refused never declares one) and undeclared by ``close``."""
-
-    def __init__(self, bus: Bus, key: str) -> None:
-        self._bus = bus
-        self._key = key
-        self._publisher: Publisher | None = None
-
-    @property
-    def open(self) -> bool:
-        """Whether a publisher is declared now."""
-        return self._publisher is not None
-
-    def __call__(self, payload: bytes) -> None:
-        if self._publisher is None:
-            self._publisher = self._bus.publisher(self._key)
-        self._publisher(payload)
-
-    def close(self) -> None:
-        """Undeclare the publisher, if one was declared."""
-        if self._publisher is not None:
-            self._publisher.close()
-            self._publisher = None
-
-
-@dataclass
-class _Stream:
-    """The worker's state of one stream."""
-
-    pipeline: ArrayPipeline
-    publish: _LazyPublisher
-    counts: StreamCounts
-    #: Frames shed since the last frame the pipeline accepted (they are in its seq gap).
-    shed_pending: int = 0
 
 
 class Service:
@@ -133,7 +100,10 @@ class Service:
             round(config.limits.forget_after_s * 1e9),
             clock,
         )
-        self._streams: dict[str, _Stream] = {}
+        self._streams: dict[str, Stream] = {}
+        self._tools = ToolBook(config.arrays, config.limits.max_streams)
+        #: Tool definitions heard, waiting for the worker (a few per tracker: rare).
+        self._tool_inbox: deque[tuple[str, bytes]] = deque(maxlen=TOOL_QUEUE)
         self._bus: Bus | None = None
         self._queries: QueryInbox | None = None
         self._started_ns = clock()
@@ -142,8 +112,7 @@ class Service:
         #: at least every 20 ms.
         self.tick_period_s = min(0.02, stale_s / 5.0)
         self._next_repeat_ns = self._next_gauges_ns = self._started_ns
-        self._query_tokens = 1.0
-        self._last_tick_ns = self._started_ns
+        self._replies = ReplyBudget(config.limits.state_replies_per_s, self._started_ns)
 
     # -- life cycle ---------------------------------------------------------------------
 
@@ -160,13 +129,24 @@ class Service:
             ),
         )
         self._queries = bus.query_inbox(state_key(self.prefix, self.instance), QUERY_RING)
+        # Tool definitions: those published from now on, and those published before
+        # (their trackers answer queries). Both wait in a small queue for the worker.
+        tools = f"{self.prefix}/geometry/**"
+        bus.subscribe(tools, self._heard_tool, max_bytes=limit)
+        bus.ask(tools, self._heard_tool)
         bus.liveliness_token(liveliness_key(self.prefix, self.instance))
+
+    def _heard_tool(self, key: str, payload: bytes) -> None:
+        """A tool definition (Zenoh's thread): filed for the worker."""
+        self._tool_inbox.append((key, payload))
 
     def serve(self, stop: threading.Event) -> None:
         """The worker: frames in turn, the timer's work between them, until ``stop``."""
         next_tick_ns = self._clock()
         period_ns = round(self.tick_period_s * 1e9)
         while not stop.is_set():
+            if self._tool_inbox:  # before frames: a tracker sends its tools first
+                self._take_tools()
             wait_s = max(0.0, (next_tick_ns - self._clock()) * 1e-9)
             self.process(wait_s)
             now_ns = self._clock()
@@ -194,7 +174,7 @@ class Service:
 
     def _frame(self, taken: Taken) -> None:
         inbox, counts = taken.inbox, taken.inbox.counts
-        stream: _Stream | None = inbox.stream
+        stream: Stream | None = inbox.stream
         now_ns = self._clock()
         if stream is not None and taken.shed:
             stream.shed_pending += taken.shed
@@ -255,23 +235,50 @@ class Service:
             counts.latency.observe((t_pub_ns - frame.t_ns) * 1e-9)
         self._publish_alerts(stream, alerts)
 
-    def _new_stream(self, inbox: Inbox) -> _Stream:
+    def _new_stream(self, inbox: Inbox) -> Stream:
         """The state of a stream about to get its first frame (kept only if accepted)."""
         assert self._bus is not None
-        config, array = self.config, inbox.array
-        geometry = next((a for a in config.arrays if a.name == array), None)
-        pipeline = ArrayPipeline(
-            inbox.tracker,
+        publish = StreamPublisher(
+            self._bus, stream_key(self.prefix, "filtered", inbox.tracker, inbox.array)
+        )
+        return Stream(self._pipeline(inbox.tracker, inbox.array), publish, inbox.counts)
+
+    def _pipeline(self, tracker: str, array: str) -> ArrayPipeline:
+        """A new pipeline for ``tracker/array``, with the geometry the tool book gives."""
+        geometry, _source = self._tools.geometry(tracker, array)
+        # The configuration as this stream sees it: its own geometry, or none.
+        config = self.config.model_copy(update={"arrays": () if geometry is None else (geometry,)})
+        return ArrayPipeline(
+            tracker,
             array,
             config,
             lambda ids: build_tracker(config, array, ids),
             fixed_ids=list(geometry.fiducials) if geometry is not None else None,
             instance=self.instance,
         )
-        publish = _LazyPublisher(
-            self._bus, stream_key(self.prefix, "filtered", inbox.tracker, array)
-        )
-        return _Stream(pipeline, publish, inbox.counts)
+
+    def _take_tools(self) -> None:
+        """Take the tool definitions heard; a stream whose geometry changes restarts."""
+        while self._tool_inbox:
+            key, payload = self._tool_inbox.popleft()
+            try:
+                tracker, array = parse_stream_key(self.prefix, "geometry", key)
+            except KeyExpressionError as exc:
+                self.metrics.tool_definitions.labels(outcome="refused").inc()
+                self._log.warning("tool", str(exc))
+                continue
+            heard = self._tools.offer(tracker, array, payload)
+            outcome = "accepted" if heard.accepted else "refused"
+            self.metrics.tool_definitions.labels(outcome=outcome).inc()
+            if heard.accepted:
+                self._events.info("tool", heard.message)
+            else:
+                self._log.warning("tool", heard.message)
+            stream = self._streams.get(stream_key(self.prefix, "raw", tracker, array))
+            if heard.changed and stream is not None:
+                self._publish_alerts(stream, stream.pipeline.forget("tool definition changed"))
+                stream.pipeline = self._pipeline(tracker, array)
+                stream.shed_pending = 0
 
     def _discard(self, inbox: Inbox) -> None:
         """Forget an inbox whose first frame was refused: garbage holds no place."""
@@ -282,7 +289,7 @@ class Service:
         self.metrics.count_rejected(counts, reason)
         self._log.warning(reason, f"{key[:200]}: {detail}")
 
-    def _publish_alerts(self, stream: _Stream, alerts: list[Alert]) -> None:
+    def _publish_alerts(self, stream: Stream, alerts: list[Alert]) -> None:
         assert self._bus is not None
         pipeline = stream.pipeline
         for alert in alerts:
@@ -316,7 +323,6 @@ class Service:
         if now_ns >= self._next_gauges_ns:
             self._next_gauges_ns = now_ns + round(GAUGE_PERIOD_S * 1e9)
             self._refresh_gauges()
-        self._last_tick_ns = now_ns
 
     def _guarded_call(self, work: Callable[[], None]) -> None:
         try:
@@ -326,7 +332,7 @@ class Service:
             if self._log.warning("internal", "error in the service's timer"):
                 log.exception("internal error in the service's timer")
 
-    def _tick_stream(self, stream: _Stream, now_ns: int, repeat: bool) -> None:
+    def _tick_stream(self, stream: Stream, now_ns: int, repeat: bool) -> None:
         alerts = stream.pipeline.on_tick(now_ns)
         if repeat:
             alerts += stream.pipeline.repeats()
@@ -335,7 +341,7 @@ class Service:
 
     def _drop(self, inbox: Inbox, now_ns: int) -> None:
         """Drop an evicted stream: clear its alerts, undeclare its publisher."""
-        stream: _Stream | None = inbox.stream
+        stream: Stream | None = inbox.stream
         self.metrics.retire_stream_counts(inbox.counts)
         if stream is None:
             return
@@ -350,12 +356,10 @@ class Service:
     def _answer_queries(self, now_ns: int) -> None:
         """Answer waiting state queries, at most ``limits.state_replies_per_s``."""
         assert self._queries is not None
-        rate = self.config.limits.state_replies_per_s
-        elapsed_s = (now_ns - self._last_tick_ns) * 1e-9
-        self._query_tokens = min(max(rate, 1.0), self._query_tokens + rate * elapsed_s)
-        if self._query_tokens >= 1.0:
-            answered = self._queries.answer(self.state_json, int(self._query_tokens))
-            self._query_tokens -= answered
+        allowed = self._replies.allowance(now_ns)
+        if allowed:
+            answered = self._queries.answer(self.state_json, allowed)
+            self._replies.spend(answered)
             if answered:
                 self.metrics.state_replies.inc(answered)
 
@@ -370,23 +374,14 @@ class Service:
     # -- the state reply ---------------------------------------------------------------
 
     def state(self) -> ServiceState:
-        """What a UI that joins late needs: streams, fiducial status, active alerts (at
-        most ``limits.state_max_arrays`` streams, the total beside them)."""
-        streams = list(self._streams.values())
-        listed = streams[: self.config.limits.state_max_arrays]
-        active = [
-            ActiveAlert(tracker=s.pipeline.tracker_name, array=s.pipeline.array_name, alert=a)
-            for s in listed
-            for a in s.pipeline.active.values()
-        ]
-        return ServiceState(
-            version=__version__,
+        """The state reply now (``state.service_state``)."""
+        return service_state(
+            [s.pipeline for s in self._streams.values()],
+            self._tools,
             instance=self.instance,
-            uptime_s=round((self._clock() - self._started_ns) * 1e-9, 3),
+            uptime_s=(self._clock() - self._started_ns) * 1e-9,
             config_digest=self.digest,
-            arrays=[s.pipeline.state() for s in listed],
-            active_alerts=active,
-            arrays_total=len(streams),
+            max_arrays=self.config.limits.state_max_arrays,
         )
 
     def state_json(self) -> bytes:

@@ -281,11 +281,19 @@ class Metrics:
         self.state_replies = Counter(
             "kf_state_replies", "State queries answered", registry=registry
         )
+        self.tool_definitions = Counter(
+            "kf_tool_definitions",
+            "Tool definitions heard on the bus, by outcome",
+            ["outcome"],
+            registry=registry,
+        )
         for reason in REJECT_REASONS:
             self.frames_rejected.labels(reason=reason)
         for kind in ALERT_KINDS:
             self.alerts.labels(kind=kind)
             self.active_alerts.labels(kind=kind)
+        for outcome in ("accepted", "refused"):
+            self.tool_definitions.labels(outcome=outcome)
 
     def stream_counts(self, tracker: str = "", array: str = "") -> StreamCounts:
         """The per-frame counts of a new stream, listed under its labels."""

@@ -375,6 +375,18 @@ class Bus:
         self._keep(queryable)
         return QueryInbox(queryable, key)
 
+    def ask(
+        self, selector: str, on_reply: Callable[[str, bytes], None], timeout_s: float = 2.0
+    ) -> None:
+        """Query ``selector`` without waiting: ``on_reply(key, payload)`` runs on Zenoh's
+        thread for each reply that comes within ``timeout_s``."""
+
+        def callback(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                on_reply(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+
+        self.session.get(selector, callback, timeout=timeout_s)
+
     def query(self, selector: str, timeout_s: float = 1.0) -> list[bytes]:
         """The payloads of every reply to ``selector`` within ``timeout_s``."""
         replies = self.session.get(selector, timeout=timeout_s)

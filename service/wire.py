@@ -123,6 +123,40 @@ class Alert(msgspec.Struct, frozen=True):
     repeat: bool = False
 
 
+class ToolFiducial(msgspec.Struct, frozen=True):
+    """One fiducial of a tool definition: its id and position in the array's frame, mm."""
+
+    id: int
+    xyz: tuple[float, float, float]
+
+
+class ToolDefinition(msgspec.Struct, frozen=True):
+    """A surgical array's geometry as its tracker knows it (from an NDI ROM file, an
+    Atracsys geometry file, a PLUS tool definition), on ``{prefix}/geometry/{tracker}/{array}``.
+
+    ``fre_max_mm`` is the fit residual above which ``geometry`` is raised.
+    """
+
+    fiducials: list[ToolFiducial]
+    fre_max_mm: float = 0.5
+    v: int = PROTOCOL_VERSION
+
+
+class ToolState(msgspec.Struct, frozen=True):
+    """Which geometry a (tracker, array) uses, and where it came from (state reply).
+
+    ``source``: ``yaml`` (the service's configuration), ``bus`` (the tracker's
+    definition) or ``none``; ``refused``: why the tracker's last definition was refused
+    (or overridden by the YAML), else None.
+    """
+
+    tracker: str
+    array: str
+    source: Literal["yaml", "bus", "none"]
+    fiducial_ids: list[int]
+    refused: str | None = None
+
+
 class FiducialState(msgspec.Struct, frozen=True):
     """One fiducial's status in the service's state reply."""
 
@@ -161,6 +195,9 @@ class ServiceState(msgspec.Struct, frozen=True):
     #: Streams tracked, of which ``arrays`` lists at most ``limits.state_max_arrays``
     #: (added in v1; 0 from older services, whose lists were complete).
     arrays_total: int = 0
+    #: The tool definitions heard on the bus, and the geometry each listed array uses
+    #: (added in v1), at most ``limits.state_max_arrays`` of them.
+    tools: list[ToolState] = []
 
 
 # -- codecs, built once ------------------------------------------------------------------
@@ -170,6 +207,7 @@ RAW_DECODER = msgspec.json.Decoder(RawFrame)
 FILTERED_DECODER = msgspec.json.Decoder(FilteredFrame)
 ALERT_DECODER = msgspec.json.Decoder(Alert)
 STATE_DECODER = msgspec.json.Decoder(ServiceState)
+TOOL_DECODER = msgspec.json.Decoder(ToolDefinition)
 
 
 def encode(message: msgspec.Struct) -> bytes:
@@ -185,7 +223,8 @@ class KeyExpressionError(ValueError):
 
 
 def stream_key(prefix: str, stream: str, tracker: str, array: str) -> str:
-    """``{prefix}/{stream}/{tracker}/{array}`` for stream in raw, truth, filtered, alerts."""
+    """``{prefix}/{stream}/{tracker}/{array}`` for stream in raw, truth, filtered, alerts,
+    geometry."""
     return f"{prefix}/{stream}/{tracker}/{array}"
 
 

@@ -31,6 +31,7 @@ from kf_service.wire import DEFAULT_PREFIX
 from .lockstep import Lockstep
 from .publish import PaceReport, StopFlag, pace, scenario_messages, scenario_publishers
 from .scenarios import NAMES, Scenario, generator
+from .tools import publish_tools
 
 
 def positive_float(text: str) -> float:
@@ -92,6 +93,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         metavar="F",
         help="run the clock F times faster; 0 = as fast as possible (default: 1)",
+    )
+    parser.add_argument(
+        "--no-tools",
+        action="store_true",
+        help="do not publish the arrays' tool definitions on {prefix}/geometry/... (a"
+        " tracker that does not know its tools: the service then needs the YAML's arrays)",
     )
     parser.add_argument(
         "--lockstep",
@@ -180,6 +187,8 @@ def simulate(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
     names = [f"array{i}" for i in range(args.arrays)]
     with Bus(settings_from_args(args)) as bus:
         publishers = scenario_publishers(bus, args.prefix, args.tracker, names, truth=args.truth)
+        if not args.no_tools:
+            publish_tools(bus, args.prefix, args.tracker, names, scenarios)
         lockstep = Lockstep(bus, args.prefix) if args.lockstep else None
         if lockstep is not None:
             for i, name in enumerate(names):

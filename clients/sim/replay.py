@@ -24,6 +24,7 @@ from kf_service.wire import stream_key
 
 from .lockstep import Lockstep
 from .publish import Message, pace
+from .tools import publish_tool_payloads
 
 
 class ReplayError(Exception):
@@ -82,6 +83,16 @@ def recorded_messages(
         yield Message((int(t_ns) - first_t_ns) / 1e9, channel, bytes(payload))
 
 
+def recorded_tools(conn: sqlite3.Connection) -> dict[tuple[str, str], bytes]:
+    """The last tool definition recorded per (tracker, array) (none in a recording made
+    before kf-record kept them, or in a bare ``frames`` table)."""
+    try:
+        rows = conn.execute("SELECT tracker, array, payload FROM tools ORDER BY recv_ns").fetchall()
+    except sqlite3.OperationalError:  # no tools table
+        return {}
+    return {(str(tracker), str(array)): bytes(payload) for tracker, array, payload in rows}
+
+
 def run_replay(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
     """Replay ``args.replay``; print what was sent on stderr. Exit 2 for a bad DB."""
     path = Path(args.replay)
@@ -102,6 +113,9 @@ def run_replay(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
                 i: bus.publisher(stream_key(args.prefix, *key), drop_when_congested=False)
                 for key, i in channels.items()
             }
+            # The recorded tool definitions first, so that the service gives each array
+            # the geometry it had (a stream's geometry fixes its filters from frame one).
+            publish_tool_payloads(bus, args.prefix, recorded_tools(conn))
             lockstep = Lockstep(bus, args.prefix) if args.lockstep else None
             if lockstep is not None:
                 for (stream, tracker, array), i in channels.items():

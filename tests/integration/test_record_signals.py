@@ -184,7 +184,9 @@ def test_a_stop_in_mid_stream_loses_nothing_in_the_middle(recording: Recording) 
 
 def test_the_progress_line_counts_per_stream(recording: Recording) -> None:
     publish_everything(recording.bus)
-    wanted = f"truth {N_FRAMES} filtered {N_FRAMES} alerts {N_ALERTS} | queue 0 | dropped 0"
+    wanted = (
+        f"truth {N_FRAMES} filtered {N_FRAMES} alerts {N_ALERTS} geometry 0 | queue 0 | dropped 0"
+    )
     assert wait_until(lambda: wanted in recording.log(), 5.0), recording.log()
     recording.proc.send_signal(signal.SIGTERM)
     assert recording.proc.wait(timeout=10) == 0

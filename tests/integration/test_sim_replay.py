@@ -163,8 +163,9 @@ def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
 ) -> None:
     first = start_kf_service()
     with contextlib.ExitStack() as stack:
-        # kf-sim talks to the service and, directly, to the test's raw recorder.
-        raw = stack.enter_context(contextlib.contextmanager(listening)("kf/raw/**"))
+        # kf-sim talks to the service and, directly, to the test's recorder of what a
+        # tracker sends: raw frames and the array's tool definition.
+        raw = stack.enter_context(contextlib.contextmanager(listening)("kf/*/rec/**"))
         client = stack.enter_context(first.client())
         filtered = Heard()
         client.subscribe("kf/filtered/rec/**", filtered.on_message)
@@ -176,7 +177,9 @@ def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
         )  # fmt: skip
         assert done.returncode == 0, done.stderr
         sent = int(first.sample("kf_frames_received_total"))
-        assert raw.heard.count() == sent
+        tools = [(k, p) for k, p in raw.heard.messages if k.startswith("kf/geometry/")]
+        raws = [(k, p) for k, p in raw.heard.messages if k.startswith("kf/raw/")]
+        assert len(raws) == sent and [k for k, _ in tools] == ["kf/geometry/rec/array0"]
         # In lockstep every frame is answered; the service's publisher may still drop a
         # few answers on a starved machine.
         wait_until(lambda: filtered.count() == sent, timeout_s=5.0)
@@ -184,7 +187,7 @@ def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
         original = filtered.messages[:]
         rows = [
             ("raw", "rec", "array0", f.seq, f.t_ns, f.t_ns, p)
-            for _, p in raw.heard.messages
+            for _, p in raws
             for f in [RAW_DECODER.decode(p)]
         ] + [
             ("filtered", "rec", "array0", f.seq, f.t_ns, f.t_pub_ns, p)
@@ -193,6 +196,12 @@ def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
         ]
     db = tmp_path / "recorded.db"
     write_db(db, rows)
+    with contextlib.closing(sqlite3.connect(db)) as conn, conn:  # as kf-record keeps them
+        conn.execute("CREATE TABLE tools (tracker, array, recv_ns, payload)")
+        conn.executemany(
+            "INSERT INTO tools VALUES ('rec', 'array0', ?, ?)",
+            [(i, p) for i, (_, p) in enumerate(tools)],
+        )
 
     second = start_kf_service()
     with second.client() as client:
@@ -213,6 +222,11 @@ def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
     common = sorted(before.keys() & after.keys())
     assert len(common) >= 0.9 * sent
     assert [after[seq] for seq in common] == [before[seq] for seq in common]
+    # The replay gave the array its recorded geometry: the pose is there again.
+    assert all(after[seq].pose is not None for seq in common[-10:])
     # The stream did exercise gaps and missing fiducials, not just the easy case.
     assert max(before) + 1 > sent
-    assert any(f.status == "coasting" for frame in before.values() for f in frame.fiducials)
+    # (with the geometry, a fiducial not seen is reconstructed from the others)
+    assert any(
+        f.status in ("coasting", "reconstructed") for frame in before.values() for f in frame.fiducials
+    )

@@ -26,6 +26,7 @@ TYPES: dict[str, type[msgspec.Struct]] = {
     "FilteredFrame": wire.FilteredFrame,
     "Alert": wire.Alert,
     "ServiceState": wire.ServiceState,
+    "ToolDefinition": wire.ToolDefinition,
 }
 
 

@@ -1,0 +1,54 @@
+"""What the worker keeps of each stream: its pipeline, its publisher, its counts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .pipeline import ArrayPipeline
+from .telemetry import StreamCounts
+from .transport import Bus, Publisher
+
+
+class StreamPublisher:
+    """A stream's publisher of filtered frames, declared at its first put (a stream whose
+    first frame is refused never declares one) and undeclared by ``close`` (a stream
+    dropped from the table must not leave its publisher behind)."""
+
+    def __init__(self, bus: Bus, key: str) -> None:
+        self._bus = bus
+        self._key = key
+        self._publisher: Publisher | None = None
+
+    @property
+    def open(self) -> bool:
+        """Whether a publisher is declared now."""
+        return self._publisher is not None
+
+    def __call__(self, payload: bytes) -> None:
+        if self._publisher is None:
+            self._publisher = self._bus.publisher(self._key)
+        self._publisher(payload)
+
+    def close(self) -> None:
+        """Undeclare the publisher, if one was declared."""
+        if self._publisher is not None:
+            self._publisher.close()
+            self._publisher = None
+
+
+@dataclass
+class Stream:
+    """The worker's state of one (tracker, array) stream.
+
+    Attributes:
+        pipeline: its sequence rules, tracker and alert state.
+        publish: its filtered frames' publisher.
+        counts: its per-frame metrics (shared with its inbox).
+        shed_pending: frames shed since the last frame the pipeline accepted: they are
+            in its next seq gap, and neither dropped nor absences.
+    """
+
+    pipeline: ArrayPipeline
+    publish: StreamPublisher
+    counts: StreamCounts
+    shed_pending: int = 0
