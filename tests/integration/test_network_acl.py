@@ -407,11 +407,17 @@ def test_the_ui_reads_the_service_state(room: Room, procedure: Procedure) -> Non
     assert ("cam0", "array0") in {(a.tracker, a.array) for a in state.arrays}
 
 
+def services_alive(bus: Bus) -> list[str]:
+    """The service instances whose token ``bus`` finds: ``kf/service/{instance}`` (the
+    service may hold more tokens below its own, e.g. for a shard it serves)."""
+    return sorted({"/".join(k.split("/")[:3]) for k in bus.alive("kf/service/**")})
+
+
 def test_the_ui_sees_the_service_alive(room: Room) -> None:
     key = f"kf/service/{INSTANCE}"
     assert (key, True) in room.ui_tokens
     with room.open("ui") as ui:
-        assert ui.alive("kf/service/**") == [key]
+        assert services_alive(ui) == [key]
 
 
 def test_a_standby_service_sees_the_active_instance(room: Room) -> None:
@@ -422,7 +428,7 @@ def test_a_standby_service_sees_the_active_instance(room: Room) -> None:
         standby.watch_liveliness("kf/service/**", lambda k, alive: seen.append((k, alive)))
         assert wait_until(lambda: (key, True) in seen, timeout_s=5.0)
     with room.open("service") as standby:  # a fresh one asks (no subscriber to answer)
-        assert standby.alive("kf/service/**") == [key]
+        assert services_alive(standby) == [key]
 
 
 def test_the_service_fetches_array_definitions_from_the_tracker(room: Room) -> None:
@@ -548,7 +554,8 @@ def test_a_forged_liveliness_token_is_never_seen(
             alive = ui.alive("kf/service/**")
     seen = [key for key, _ in room.ui_tokens if key == fake] + [k for k in alive if k == fake]
     print(f"{forger} declares token {fake}: {len(seen)} seen; seen alive: {alive}")
-    assert alive == [f"kf/service/{INSTANCE}"]  # the real one is seen, the fake is not
+    assert f"kf/service/{INSTANCE}" in alive  # the real one is seen
+    assert all(k.startswith(f"kf/service/{INSTANCE}") for k in alive)  # only the real one
     assert seen == []
 
 

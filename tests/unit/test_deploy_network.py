@@ -182,3 +182,8 @@ def test_docs_deploy_lists_exactly_the_rights_of_router_json5() -> None:
         for r in acl["rules"]
     }  # fmt: skip
     assert documented == granted
+
+
+def test_the_router_serves_at_once() -> None:
+    # no scouting, so no scouting delay before it serves (0.5 s by default)
+    assert parsed("router")["scouting"]["delay"] == 0
