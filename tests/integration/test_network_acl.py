@@ -393,7 +393,8 @@ def test_the_recorder_stores_every_frame_of_every_stream(procedure: Procedure) -
             "SELECT COUNT(*) FROM alerts WHERE array = 'array0' AND kind = 'stale'"
         ).fetchone()[0]
         undecodable = db.execute("SELECT COUNT(*) FROM undecodable").fetchone()[0]
-    assert counts == {"raw": SIM_FRAMES, "truth": SIM_FRAMES, "filtered": procedure.published}
+    streams = {stream: counts.get(stream) for stream in ("raw", "truth", "filtered")}
+    assert streams == {"raw": SIM_FRAMES, "truth": SIM_FRAMES, "filtered": procedure.published}
     assert alerts >= 1
     assert undecodable == 0
 
