@@ -368,6 +368,9 @@ def test_the_service_accounts_for_every_frame(procedure: Procedure) -> None:
 def test_every_published_frame_reaches_the_ui(procedure: Procedure) -> None:
     frames = [FILTERED_DECODER.decode(p) for p in procedure.ui_filtered]
     seqs = [f.seq for f in frames]
+    print(f"tracker sent {SIM_FRAMES}; service received {procedure.received:.0f},"
+          f" published {procedure.published:.0f}, shed {procedure.shed:.0f};"
+          f" UI heard {len(frames)}")  # fmt: skip
     # (Were one missing, the recording says where: a frame both the UI and the recorder
     # lack left the service's own link, whose DROP congestion control waits 50 µs.)
     assert len(frames) == procedure.published, sorted(set(range(SIM_FRAMES)) - set(seqs))
