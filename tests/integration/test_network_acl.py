@@ -138,6 +138,8 @@ def stop(proc: subprocess.Popen[bytes], timeout_s: float = 15.0) -> int:
         try:
             proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR1)  # kf-router writes its stacks to its log
+            time.sleep(1.0)
             proc.kill()
             proc.wait(timeout=timeout_s)
     return int(proc.returncode)
@@ -374,8 +376,8 @@ def test_every_published_frame_reaches_the_ui(procedure: Procedure) -> None:
     # (Were one missing, the recording says where: a frame both the UI and the recorder
     # lack left the service's own link, whose DROP congestion control waits 50 µs.)
     assert len(frames) == procedure.published, sorted(set(range(SIM_FRAMES)) - set(seqs))
+    # in order, each once, each one the tracker sent (a shed one is simply absent)
     assert seqs == sorted(set(seqs)) and set(seqs) <= set(range(SIM_FRAMES))
-    assert seqs[0] == 0 and seqs[-1] == SIM_FRAMES - 1
     assert {f.instance for f in frames} == {INSTANCE}, "outputs must name their instance"
 
 

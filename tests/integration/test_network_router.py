@@ -135,3 +135,17 @@ def test_missing_certificates_exit_1(tmp_path: Path) -> None:
                         "--listen", f"tls/127.0.0.1:{free_port()}")  # fmt: skip
     assert result.returncode == 1
     assert "TLS" in result.stderr
+
+
+def test_sigusr1_prints_the_stacks_and_the_router_goes_on(site: Path) -> None:
+    port = free_port()
+    proc = start_router(site, "--config", str(ROUTER_FILE), "--listen", f"tls/127.0.0.1:{port}")
+    try:
+        proc.send_signal(signal.SIGUSR1)
+        assert wait_until(lambda: accepts(port), timeout_s=5.0)
+        assert proc.poll() is None
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=15)
+    assert proc.returncode == 0
+    assert "Current thread" in err or "Thread 0x" in err, err

@@ -16,6 +16,7 @@ import pytest
 from kf_service.bus_settings import (
     DEFAULT_KEEP_ALIVE,
     DEFAULT_LEASE_MS,
+    DEFAULT_REAL_TIME_BATCHES,
     DEFAULT_RETRY,
     DEFAULT_WAIT_BEFORE_DROP_US,
 )
@@ -72,6 +73,7 @@ def test_a_client_file_states_the_transports_defaults(name: str) -> None:
     assert tx["queue"]["congestion_control"]["drop"]["wait_before_drop"] == (
         DEFAULT_WAIT_BEFORE_DROP_US
     )
+    assert tx["queue"]["size"]["real_time"] == DEFAULT_REAL_TIME_BATCHES
     assert c["connect"]["retry"] == DEFAULT_RETRY
     # fail at once rather than wait on the first endpoint only (see the file)
     assert c["connect"]["timeout_ms"] == 0
@@ -93,6 +95,12 @@ def test_the_router_listens_on_tls_only_with_mutual_tls() -> None:
     assert link["tls"]["listen_certificate"] == "certs/router.pem"
     assert link["tls"]["listen_private_key"] == "certs/router.key"
     assert link["tx"]["lease"] == DEFAULT_LEASE_MS
+    assert link["tx"]["keep_alive"] == DEFAULT_KEEP_ALIVE
+    # it relays to every subscriber as the clients send
+    assert link["tx"]["queue"]["size"]["real_time"] == DEFAULT_REAL_TIME_BATCHES
+    assert link["tx"]["queue"]["congestion_control"]["drop"]["wait_before_drop"] == (
+        DEFAULT_WAIT_BEFORE_DROP_US
+    )
 
 
 def test_the_access_control_denies_by_default_and_only_allows() -> None:
