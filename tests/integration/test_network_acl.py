@@ -298,6 +298,8 @@ class Procedure:
     published: float
     shed: float
     rejected: float
+    #: Tool definitions the service accepted (kf-sim publishes its array's geometry).
+    tools_accepted: float
 
 
 @pytest.fixture(scope="module")
@@ -346,6 +348,7 @@ def procedure(room: Room) -> Procedure:
         shed=room.sample(f"kf_stream_frames_shed_total{STREAM}"),
         rejected=sum(room.sample(f'kf_frames_rejected_total{{reason="{reason}"}}')
                      for reason in REJECT_REASONS),
+        tools_accepted=room.sample('kf_tool_definitions_total{outcome="accepted"}'),
     )
 
 
@@ -379,6 +382,11 @@ def test_every_published_frame_reaches_the_ui(procedure: Procedure) -> None:
     # in order, each once, each one the tracker sent (a shed one is simply absent)
     assert seqs == sorted(set(seqs)) and set(seqs) <= set(range(SIM_FRAMES))
     assert {f.instance for f in frames} == {INSTANCE}, "outputs must name their instance"
+
+
+def test_the_trackers_array_definition_reaches_the_service(procedure: Procedure) -> None:
+    # kf-sim, as tracker-cam0, puts its array's tool definition on kf/geometry/cam0/...
+    assert procedure.tools_accepted >= 1
 
 
 def test_the_alerts_reach_the_ui(procedure: Procedure) -> None:
