@@ -33,6 +33,8 @@ from .config import LoadedConfig
 from .ingest import Inbox, Ingest, Taken
 from .pipeline import ArrayPipeline
 from .ratelimit import RateLimitedLog
+from .serving import Serving
+from .shard import EVERY_STREAM, Shard
 from .state import ReplyBudget, service_state
 from .streams import Stream, StreamPublisher
 from .telemetry import Metrics, StreamCounts
@@ -73,6 +75,8 @@ class Service:
         instance: this instance's name (liveliness and state keys, ``instance`` fields).
         metrics: the metric families to record into.
         clock: monotonic ns (the service's own clock for ages and silences).
+        shard: the streams this instance serves (``--shard K/N``; all by default).
+        standby: serve only while no other instance serves the shard (``--standby``).
     """
 
     def __init__(
@@ -81,6 +85,8 @@ class Service:
         instance: str,
         metrics: Metrics,
         clock: Callable[[], int] = time.monotonic_ns,
+        shard: Shard = EVERY_STREAM,
+        standby: bool = False,
     ) -> None:
         config = self.config = loaded.service
         self.digest = loaded.digest
@@ -99,7 +105,10 @@ class Service:
             config.limits.max_streams,
             round(config.limits.forget_after_s * 1e9),
             clock,
+            owns=shard.owns if shard.count > 1 else None,
         )
+        self.serving = Serving(self.prefix, instance, shard, standby)
+        self.ingest.serving = False  # until the role says so (at the first tick)
         self._streams: dict[str, Stream] = {}
         self._tools = ToolBook(config.arrays, config.limits.max_streams)
         #: Tool definitions heard, waiting for the worker (a few per tracker: rare).
@@ -135,6 +144,28 @@ class Service:
         bus.subscribe(tools, self._heard_tool, max_bytes=limit)
         bus.ask(tools, self._heard_tool)
         bus.liveliness_token(liveliness_key(self.prefix, self.instance))
+        self.serving.attach(bus)
+        self._serve_or_step_down()
+
+    def _serve_or_step_down(self) -> None:
+        """Begin or stop serving the shard, as the serving tokens say."""
+        decision = self.serving.decide()
+        if decision == "serve":
+            self.ingest.serving = True
+            self.metrics.serving.set(1)
+            log.info("serving shard %s of the streams", self.serving.shard)
+        elif decision == "step down":
+            # Another instance began serving the shard after this one: it wins. This
+            # one's streams go silently (their alerts are the other's to publish now).
+            self.ingest.serving = False
+            self.metrics.serving.set(0)
+            for inbox in self.ingest.clear():
+                self.metrics.retire_stream_counts(inbox.counts)
+                stream: Stream | None = inbox.stream
+                if stream is not None:
+                    stream.publish.close()
+            self._streams.clear()
+            log.warning("stepped down: another instance serves shard %s", self.serving.shard)
 
     def _heard_tool(self, key: str, payload: bytes) -> None:
         """A tool definition (Zenoh's thread): filed for the worker."""
@@ -145,8 +176,6 @@ class Service:
         next_tick_ns = self._clock()
         period_ns = round(self.tick_period_s * 1e9)
         while not stop.is_set():
-            if self._tool_inbox:  # before frames: a tracker sends its tools first
-                self._take_tools()
             wait_s = max(0.0, (next_tick_ns - self._clock()) * 1e-9)
             self.process(wait_s)
             now_ns = self._clock()
@@ -159,6 +188,10 @@ class Service:
         """Process the next waiting frame, waiting up to ``wait_s`` for one; whether
         there was one. Never raises."""
         taken = self.ingest.take(wait_s)
+        # Tool definitions before the frame: a tracker sends its tools first, and Zenoh
+        # delivered them first (they may have come while the worker waited for this).
+        if self._tool_inbox:
+            self._take_tools()
         if taken is None:
             return False
         try:
@@ -312,6 +345,7 @@ class Service:
     def tick(self, now_ns: int) -> None:
         """Raise ``stale``, clear ``overload``, repeat alerts, answer queries, drop
         evicted streams, refresh the gauges. Never raises."""
+        self._guarded_call(self._serve_or_step_down)
         for inbox in self.ingest.evictions():
             self._guarded_call(partial(self._drop, inbox, now_ns))
         repeat = now_ns >= self._next_repeat_ns
@@ -382,6 +416,8 @@ class Service:
             uptime_s=(self._clock() - self._started_ns) * 1e-9,
             config_digest=self.digest,
             max_arrays=self.config.limits.state_max_arrays,
+            shard=str(self.serving.shard),
+            serving_since_ns=self.serving.role.since_ns,
         )
 
     def state_json(self) -> bytes:

@@ -22,6 +22,7 @@ from . import __version__
 from .app import Service, run
 from .config import ConfigError, load_config
 from .ratelimit import RateLimitedLog
+from .shard import EVERY_STREAM, Shard
 from .telemetry import Metrics, serve
 from .transport import Bus, BusError, add_bus_arguments, settings_from_args
 
@@ -33,6 +34,13 @@ MESSAGE_OVERHEAD_BYTES = 4096
 
 class _StoppedWaitingError(Exception):
     """A signal arrived while the service waited for its router."""
+
+
+def _shard(text: str) -> Shard:
+    try:
+        return Shard.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -63,6 +71,18 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         metavar="NAME",
         help="instance name for the liveliness and state keys (default: host)",
+    )
+    parser.add_argument(
+        "--shard",
+        type=_shard,
+        default=EVERY_STREAM,
+        metavar="K/N",
+        help="serve shard K of N of the (tracker, array) streams (default 0/1: all)",
+    )
+    parser.add_argument(
+        "--standby",
+        action="store_true",
+        help="a hot standby: serve the shard only while no other instance serves it",
     )
     parser.add_argument(
         "--log-level",
@@ -151,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)
         return 1
     try:
-        run(Service(loaded, instance, metrics), bus, stop)
+        run(Service(loaded, instance, metrics, shard=args.shard, standby=args.standby), bus, stop)
     finally:
         server.shutdown()
     return 0

@@ -30,6 +30,8 @@ from .wire import KeyExpressionError, RejectReason, parse_stream_key
 
 #: ``reject(counts, reason, key, detail)``: count and log a frame refused at ingest.
 Reject = Callable[[StreamCounts, RejectReason, str, str], None]
+#: Keys of other shards' streams remembered at most (each costs a parse and a hash once).
+FOREIGN_KEYS = 65_536
 
 
 class Inbox:
@@ -70,6 +72,11 @@ class Inbox:
         self.stream: Any = None
 
 
+#: What ``_new_inbox`` returns for another shard's key (evicted: never filed).
+_FOREIGN = Inbox("", "", "", StreamCounts())
+_FOREIGN.evicted = True
+
+
 class Taken(NamedTuple):
     """A frame the worker took: its stream, bytes, arrival (monotonic ns) and how many
     frames of the stream were replaced (shed) since the previous one taken."""
@@ -92,6 +99,8 @@ class Ingest:
         max_streams: inboxes kept at most.
         forget_after_ns: silence after which an inbox may give its place to a new one.
         clock: monotonic ns (injected so that unit tests need not sleep).
+        owns: whether a (tracker, array) is this instance's (its shard); frames of the
+            other shards' streams are ignored, not counted.
     """
 
     def __init__(
@@ -103,6 +112,7 @@ class Ingest:
         max_streams: int,
         forget_after_ns: int,
         clock: Callable[[], int] = time.monotonic_ns,
+        owns: Callable[[str, str], bool] | None = None,
     ) -> None:
         self._prefix = prefix
         self._new_counts = new_counts
@@ -116,7 +126,13 @@ class Ingest:
         self._inboxes: OrderedDict[str, Inbox] = OrderedDict()
         self._ready: deque[Inbox] = deque()
         self._evicted: list[Inbox] = []
+        self._owns = owns
+        #: Keys of other shards' streams seen (bounded: cleared when full).
+        self._foreign: set[str] = set()
         self.accepting = True
+        #: Frames are taken in only while this instance serves its shard (a standby's
+        #: ingest files nothing).
+        self.serving = True
 
     # -- Zenoh's threads ------------------------------------------------------------------
 
@@ -125,13 +141,15 @@ class Ingest:
         arrival_ns = self._clock()
         refused: tuple[StreamCounts, RejectReason, str] | None = None
         with self._lock:
-            if not self.accepting:
+            if not (self.accepting and self.serving) or key in self._foreign:
                 return
             inbox = self._inboxes.get(key)
             if inbox is not None:
                 self._inboxes.move_to_end(key)
             else:
                 inbox, refused = self._new_inbox(key, arrival_ns)
+            if inbox is not None and inbox.evicted:  # another shard's: ignored
+                return
             if inbox is not None:
                 inbox.counts.received += 1
                 inbox.last_arrival_ns = arrival_ns
@@ -164,6 +182,11 @@ class Ingest:
         except KeyExpressionError as exc:
             self._unassigned.received += 1
             return None, (self._unassigned, "malformed", str(exc))
+        if self._owns is not None and not self._owns(tracker, array):
+            if len(self._foreign) >= FOREIGN_KEYS:
+                self._foreign.clear()
+            self._foreign.add(key)
+            return _FOREIGN, None
         if len(self._inboxes) >= self._max_streams:
             oldest = next(iter(self._inboxes.values()))
             if arrival_ns - oldest.last_arrival_ns < self._forget_after_ns:
@@ -193,6 +216,18 @@ class Ingest:
                 shed, inbox.shed_waiting, inbox.payload = inbox.shed_waiting, 0, None
                 return Taken(inbox, payload, inbox.arrival_ns, shed)
         return None
+
+    def clear(self) -> list[Inbox]:
+        """Empty the table (this instance stopped serving its shard); the inboxes it held."""
+        with self._lock:
+            inboxes = list(self._inboxes.values())
+            self._inboxes.clear()
+            self._ready.clear()
+            for inbox in inboxes:
+                inbox.evicted, inbox.payload = True, None
+            inboxes += self._evicted
+            self._evicted = []
+        return inboxes
 
     def evictions(self) -> list[Inbox]:
         """The inboxes taken out of the table since the last call (their streams must go)."""

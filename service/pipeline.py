@@ -124,6 +124,8 @@ class ArrayPipeline:
         self._any_occluded = False
         #: Active alerts by (kind, fiducial); the state queryable lists them.
         self.active: dict[tuple[str, int | None], Alert] = {}
+        #: The next filtered frame is the first of these filters (``restarted``).
+        self._fresh = True
 
     # -- the frame --------------------------------------------------------------------
 
@@ -295,6 +297,7 @@ class ArrayPipeline:
         return skipped
 
     def _reset_stream(self) -> None:
+        self._fresh = True
         self.ids, self._row, self._tracker, self._tracks = [], {}, None, []
         self.last_seq, self.last_t_ns = -1, 0
         self._status = []
@@ -431,6 +434,7 @@ class ArrayPipeline:
     # -- the published frame ---------------------------------------------------------------
 
     def _filtered(self, frame: RawFrame, result: TrackResult) -> FilteredFrame:
+        fresh, self._fresh = self._fresh, False
         positions = result.position_mm.tolist()
         velocities = result.velocity_mm_s.tolist()
         stds = result.std_mm.tolist()
@@ -462,6 +466,7 @@ class ArrayPipeline:
             fiducials=fiducials,
             pose=self._pose(result),
             instance=self.instance,
+            restarted=fresh,
         )
 
     def _pose(self, result: TrackResult) -> Pose | None:

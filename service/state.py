@@ -22,6 +22,8 @@ def service_state(
     uptime_s: float,
     config_digest: str,
     max_arrays: int,
+    shard: str = "0/1",
+    serving_since_ns: int | None = None,
 ) -> ServiceState:
     """Streams, fiducial status, active alerts and the geometry of each, for the first
     ``max_arrays`` of ``pipelines``, and the definitions heard for arrays not tracked."""
@@ -42,6 +44,9 @@ def service_state(
         ],
         arrays_total=len(pipelines),
         tools=[tools.state(*key) for key in (tracked + quiet)[:max_arrays]],
+        shard=shard,
+        role="active" if serving_since_ns is not None else "standby",
+        serving_since_ns=serving_since_ns,
     )
 
 

@@ -278,6 +278,11 @@ class Metrics:
         self.open_publishers = Gauge(
             "kf_open_publishers", "Zenoh publishers held open (one per stream)", registry=registry
         )
+        self.serving = Gauge(
+            "kf_serving",
+            "1 while this instance serves its shard, 0 while it is a standby",
+            registry=registry,
+        )
         self.state_replies = Counter(
             "kf_state_replies", "State queries answered", registry=registry
         )

@@ -99,6 +99,10 @@ class FilteredFrame(msgspec.Struct, frozen=True):
     v: int = PROTOCOL_VERSION
     #: The service instance that published it (added in v1, so "" from older services).
     instance: str = ""
+    #: The stream's filters began anew with this frame (its first from this instance: a
+    #: start, a takeover by a standby, a tracker restart, a new tool definition); added
+    #: in v1.
+    restarted: bool = False
 
 
 class Alert(msgspec.Struct, frozen=True):
@@ -198,6 +202,12 @@ class ServiceState(msgspec.Struct, frozen=True):
     #: The tool definitions heard on the bus, and the geometry each listed array uses
     #: (added in v1), at most ``limits.state_max_arrays`` of them.
     tools: list[ToolState] = []
+    #: The streams this instance serves, ``K/N`` (added in v1).
+    shard: str = "0/1"
+    #: ``active`` while it serves them, ``standby`` while another instance does.
+    role: Literal["active", "standby"] = "active"
+    #: When it began serving (ns since the epoch; its filters began anew then), or None.
+    serving_since_ns: int | None = None
 
 
 # -- codecs, built once ------------------------------------------------------------------

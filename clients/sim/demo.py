@@ -143,6 +143,7 @@ def started_service(prefix: str, workdir: Path) -> Iterator[StartedService]:
 COUNTERS = {
     "kf_frames_received_total": "received",
     "kf_frames_published_total": "published",
+    "kf_frames_shed_total": "shed",
     "kf_frames_rejected_total": "rejected",
     "kf_frames_dropped_total": "seq gaps",
 }

@@ -53,7 +53,14 @@ def paper_yaml(tmp_path: Path) -> str:
     section = yaml.safe_load(path.read_text())["filter"] if path.exists() else PAPER_FILTER
     zenoh_file = tmp_path / "patient.json5"
     zenoh_file.write_text(ZENOH_PATIENT + "\n")
-    return yaml.safe_dump({"filter": section, "zenoh": {"config_file": str(zenoh_file)}})
+    # Every frame filtered, however loaded the machine (the paper's table needs them all).
+    return yaml.safe_dump(
+        {
+            "filter": section,
+            "zenoh": {"config_file": str(zenoh_file)},
+            "overload": {"max_age_ms": 2000},
+        }
+    )
 
 
 def count(db: Path, sql: str) -> int:

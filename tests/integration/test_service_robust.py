@@ -42,13 +42,20 @@ TRACKER, ARRAY = "cam", "tool"
 MIN_RECEIVED = 0.9
 
 
+#: These tests judge the filters on every frame, not the service's timeliness: a frame
+#: that waited for a loaded machine is filtered rather than shed.
+PATIENT = "overload:\n  max_age_ms: 2000\n"
+
+
 def geometry_yaml(scenario: Scenario, name: str = ARRAY) -> str:
     """A config whose ``arrays:`` entry ``name`` is the scenario's geometry (mm)."""
     rows = [
         f"      {int(fid)}: [{g[0]!r}, {g[1]!r}, {g[2]!r}]"
         for fid, g in zip(scenario.fiducial_ids, scenario.geometry_mm.tolist(), strict=True)
     ]
-    return "arrays:\n  - name: " + name + "\n    fiducials:\n" + "\n".join(rows) + "\n"
+    return (
+        PATIENT + "arrays:\n  - name: " + name + "\n    fiducials:\n" + "\n".join(rows) + "\n"
+    )
 
 
 @dataclass

@@ -51,10 +51,16 @@ def test_demo_starts_a_service_streams_the_paper_and_stops_it() -> None:
     started = re.search(r"started kf-service \(pid (\d+)\) on tcp/127\.0\.0\.1:\d+", out)
     assert started, out
     assert "metrics at http://127.0.0.1:" in out
-    # The service must have every raw frame (kf-sim's publishers block, never drop);
-    # its own filtered publisher drops when starved of CPU, so on a loaded machine a
-    # few answers may not come back, and the table says over how many frames it ran.
-    assert "the service counted received 400, published 400, rejected 0, seq gaps 0" in out
+    # The service must have every raw frame (kf-sim's publishers block, never drop), and
+    # publishes each one or, on a machine too loaded to filter it within its age bound,
+    # sheds it; its filtered publisher may also drop an answer when starved of CPU. The
+    # table says over how many frames it ran.
+    counted = re.search(
+        r"the service counted received 400, published (\d+), shed (\d+), rejected 0, seq gaps 0",
+        out,
+    )
+    assert counted, out
+    assert int(counted.group(1)) + int(counted.group(2)) == 400
     back = re.search(r"400 frames sent, (\d+) filtered frames back", out)
     assert back, out
     assert int(back.group(1)) >= 360

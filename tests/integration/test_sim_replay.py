@@ -161,7 +161,10 @@ def _without_publish_time(payload: bytes) -> FilteredFrame:
 def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
     start_kf_service: Callable[..., RunningService], tmp_path: Path
 ) -> None:
-    first = start_kf_service()
+    # Every frame filtered, however loaded the machine: a frame shed for its age would
+    # change the filters' course (the bit-exactness under test), not the contract.
+    patient = "overload:\n  max_age_ms: 2000\n"
+    first = start_kf_service(patient)
     with contextlib.ExitStack() as stack:
         # kf-sim talks to the service and, directly, to the test's recorder of what a
         # tracker sends: raw frames and the array's tool definition.
@@ -203,7 +206,7 @@ def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
             [(i, p) for i, (_, p) in enumerate(tools)],
         )
 
-    second = start_kf_service()
+    second = start_kf_service(patient)
     with second.client() as client:
         heard = Heard()
         client.subscribe("kf/filtered/rec/**", heard.on_message)
@@ -227,6 +230,5 @@ def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
     # The stream did exercise gaps and missing fiducials, not just the easy case.
     assert max(before) + 1 > sent
     # (with the geometry, a fiducial not seen is reconstructed from the others)
-    assert any(
-        f.status in ("coasting", "reconstructed") for frame in before.values() for f in frame.fiducials
-    )
+    statuses = {f.status for frame in before.values() for f in frame.fiducials}
+    assert statuses & {"coasting", "reconstructed"}
