@@ -15,6 +15,8 @@ spike gate) rejects the true measurement. ``ArrayTracker`` asks this module inst
   would. It cannot tell without geometry, with fewer than three others seen, or when
   the placement is too uncertain to refute the prediction either; then a return is
   taken (its coasted prediction alone cannot call it a spike), a spike is not.
+* ``review``: the gate's verdict on one frame, reviewed with ``Vouch`` where a gap or
+  the geometry has a say (the rules are in its docstring; ``ArrayTracker`` applies it).
 * ``rigid_rate``: the velocity (or acceleration) of a point of a rigid body from the
   other points' filtered ones, ``v(p) = u + ω × (p − c)`` fitted by least squares; a
   restarted filter begins with it instead of ``v = a = 0``.
@@ -23,6 +25,9 @@ Units: mm, mm/s, mm/s², mm²; χ² dimensionless.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -120,6 +125,27 @@ class Vouch:
         return gain
 
 
+def rigid_seeds(
+    position_mm: FloatArray,
+    velocity_mm_s: FloatArray,
+    accel_mm_s2: FloatArray,
+    others: BoolArray,
+    started: BoolArray,
+) -> tuple[NDArray[np.intp], FloatArray, FloatArray]:
+    """The velocity and acceleration of each ``started`` fiducial from the ``others``.
+
+    All arrays are one bank's rows: positions, velocities, accelerations (N, 3) and the
+    masks (N,); ``others`` must hold at least one row. Returns the started rows (M,)
+    and their rigid velocities and accelerations (M, 3) at their positions.
+    """
+    points = position_mm[others]
+    velocities, accels = velocity_mm_s[others], accel_mm_s2[others]
+    rows = np.flatnonzero(started)
+    v = np.array([rigid_rate(points, velocities, position_mm[r]) for r in rows])
+    a = np.array([rigid_rate(points, accels, position_mm[r]) for r in rows])
+    return rows, v, a
+
+
 def rigid_rate(points_mm: FloatArray, rates: FloatArray, at_mm: FloatArray) -> FloatArray:
     """The rate (velocity or acceleration) at ``at_mm`` (3,) of the rigid motion that best
     explains ``rates`` (M, 3) at ``points_mm`` (M, 3), M ≥ 1.
@@ -143,3 +169,87 @@ def rigid_rate(points_mm: FloatArray, rates: FloatArray, at_mm: FloatArray) -> F
     u, omega = solution[:3], solution[3:]
     out: FloatArray = np.asarray(u + np.cross(omega, at_mm - centre), dtype=np.float64)
     return out
+
+
+class Review(NamedTuple):
+    """The gate's verdict after ``review``, per fiducial.
+
+    Attributes:
+        rejected: the measurement is not used this frame, (N,).
+        restart: the filters restart at this frame's measurement, (N,).
+        trusted: rows the geometry vouched for: trusted at once after their (re)start.
+    """
+
+    rejected: list[bool]
+    restart: list[bool]
+    trusted: list[int]
+
+
+class FrameGate(NamedTuple):
+    """What ``review`` needs of one frame, per fiducial (lists of N).
+
+    Attributes:
+        rejected: the spike gate's own verdict (``occlusion.gate_rows``).
+        returning: seen again, not seen since the filter last took a measurement.
+        live: the output bank holds a filter.
+        missed: the measurement is beyond the gate from the filter's prediction.
+        stale: the gap outlasted the frames a coasted prediction is trusted for, on a
+            moving array.
+        spike_allowed: the gate may still reject it (under ``max_consecutive``).
+        fast: the fast model is the output (then only the geometry calls a spike).
+    """
+
+    rejected: list[bool]
+    returning: list[bool]
+    live: list[bool]
+    missed: list[bool]
+    stale: list[bool]
+    spike_allowed: list[bool]
+    fast: bool
+
+
+def review(frame: FrameGate, vouched: Callable[[int, bool], bool | None]) -> Review:
+    """The gate's verdict, reviewed where the geometry or a gap has a say.
+
+    ``vouched(row, against_prediction)`` is ``Vouch.judge`` for that row, with or
+    without the filter's prediction (None: no geometry, or it cannot tell).
+
+    * A fiducial seen on the last frame that the gate rejects is kept when the geometry
+      vouches for it (the array turning faster than its filter, not a spike), and,
+      while the fast model is the output, whenever the geometry cannot tell.
+    * A returning fiducial whose filter was dropped (by the pipeline's ``lost``)
+      restarts anyway; it is trusted at once if its measurement agrees with the fit.
+    * A returning fiducial whose live filter's prediction misses, or is stale, restarts
+      at its measurement, trusted at once when the geometry vouches for it; when the
+      geometry refutes a miss it is rejected as a spike, for as long as the gate may
+      reject one (a lasting disagreement, a covered fiducial coming back, is then
+      taken, untrusted, for the occlusion tests). Otherwise an ordinary update.
+    """
+    rejected = list(frame.rejected)
+    restart = [False] * len(rejected)
+    trusted: list[int] = []
+    for row, returning in enumerate(frame.returning):
+        if not returning:
+            if rejected[row]:
+                verdict = vouched(row, True)
+                if verdict or (verdict is None and frame.fast):
+                    rejected[row] = False
+            continue
+        if not frame.live[row]:
+            if vouched(row, False) is True:
+                trusted.append(row)
+            continue
+        missed = frame.missed[row]
+        if not missed and not frame.stale[row]:
+            continue  # its coasted prediction holds: an ordinary update
+        # A miss is for the geometry to confirm; a stale prediction that happens to be
+        # near is not, so only the measurement's agreement is asked then.
+        verdict = vouched(row, missed)
+        if verdict is False and missed and frame.spike_allowed[row]:
+            rejected[row] = True
+            continue
+        rejected[row] = False
+        restart[row] = True
+        if verdict:
+            trusted.append(row)
+    return Review(rejected, restart, trusted)

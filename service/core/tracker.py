@@ -33,7 +33,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from .adaptive import MotionAdaptiveFilter, SwitchSettings, predict
+from .adaptive import MotionAdaptiveFilter, SwitchSettings
 from .array_judge import (
     COAST_TRUST_FRAMES,
     ArrayJudge,
@@ -44,7 +44,8 @@ from .array_judge import (
 from .kalman import FilterBank, StepResult
 from .noise import ProcessNoise
 from .occlusion import gate_rows
-from .reacquire import Vouch, rigid_rate
+from .prediction import predict
+from .reacquire import FrameGate, Vouch, review, rigid_seeds
 from .status import COASTING, INIT, LOST, REJECTED, TRACKING, FiducialStatus
 
 __all__ = [
@@ -321,60 +322,31 @@ class ArrayTracker:
         nis_pred: list[float],
         rejected: list[bool],
     ) -> list[bool]:
-        """The gate's verdict, reviewed where the geometry or a gap has a say.
-
-        A fiducial seen again after a gap (``returning``) whose live filter's coasted
-        prediction misses (NIS above the gate), or whose gap was longer than
-        ``COAST_TRUST_FRAMES`` on a moving array (its coasted velocity is stale), is
-        restarted at the measurement: trusted at once when the other fiducials' rigid
-        fit vouches for it, rejected as a spike when that fit refutes it (for at most
-        ``max_consecutive`` frames), simply restarted when nothing can tell. A filter
-        that is not live (the pipeline dropped it) restarts anyway, trusted at once if
-        vouched. A fiducial that was seen on the last frame and fails the gate is not
-        rejected when the geometry vouches for it: it is the array turning faster than
-        its filter, not a spike; nor, while the fast model is the output, when the
-        geometry cannot tell.
-        """
+        """The gate's verdict reviewed by ``reacquire.review`` (returns restarted,
+        vouched ones trusted at once); the rows to reject."""
         assert self.gate is not None
-        level = self.gate.nis_gate
-        live: list[bool] = self._output_bank().initialised.tolist()
+        gate = self.gate
         moving = self.adaptive is not None and self.adaptive.moving
-        fast = self.adaptive is not None and self.adaptive.fast
         stale_before = self._frame - 1 - COAST_TRUST_FRAMES
-        restart = [False] * self.n
-        out = list(rejected)
-        for row in range(self.n):
-            if not returning[row]:
-                if out[row]:
-                    verdict = self._vouched(z_mm, seen, row, predicted_mm[row])
-                    # Past the moving model only the geometry can call it a spike.
-                    if verdict or (verdict is None and fast):
-                        out[row] = False
-                continue
-            if not live[row]:
-                if self._vouched(z_mm, seen, row) is True:
-                    self._trust_now.append(row)
-                continue
-            stale = moving and self._last_used[row] < stale_before
-            if nis_pred[row] <= level and not stale:
-                continue  # its coasted prediction holds: an ordinary update
-            # A miss is for the geometry to confirm; a stale prediction that happens to
-            # be near is not, so only the measurement's agreement is asked then.
-            missed = nis_pred[row] > level
-            verdict = self._vouched(z_mm, seen, row, predicted_mm[row] if missed else None)
-            if verdict is False and missed and self._over_run[row] <= self.gate.max_consecutive:
-                # A spike, for as many frames as the gate rejects one; a lasting
-                # disagreement (a covered fiducial coming back) is taken, untrusted,
-                # for the occlusion tests to judge.
-                out[row] = True
-                continue
-            out[row] = False
-            restart[row] = True
-            if verdict:
-                self._trust_now.append(row)
-        if any(restart):
-            self.reset(np.array(restart))
-        return out
+        frame = FrameGate(
+            rejected=rejected,
+            returning=returning,
+            live=self._output_bank().initialised.tolist(),
+            missed=[value > gate.nis_gate for value in nis_pred],
+            stale=[moving and used < stale_before for used in self._last_used],
+            spike_allowed=[run <= gate.max_consecutive for run in self._over_run],
+            fast=self.adaptive is not None and self.adaptive.fast,
+        )
+        verdict = review(
+            frame,
+            lambda row, against: self._vouched(
+                z_mm, seen, row, predicted_mm[row] if against else None
+            ),
+        )
+        self._trust_now.extend(verdict.trusted)
+        if any(verdict.restart):
+            self.reset(np.array(verdict.restart))
+        return verdict.rejected
 
     def _vouched(
         self,
@@ -399,17 +371,13 @@ class ArrayTracker:
         motion-adaptive filter's moving banks are seeded (``MotionAdaptiveFilter.seed``).
         """
         assert self.adaptive is not None
-        started = result.initialised
         others = result.updated
         if not others.any():
             return result
-        output = self._output_bank()
-        points = result.position_mm[others]
-        velocities = result.velocity_mm_s[others]
-        accels = output.x[others, :, 2]
-        rows = np.flatnonzero(started)
-        v = np.array([rigid_rate(points, velocities, result.position_mm[r]) for r in rows])
-        a = np.array([rigid_rate(points, accels, result.position_mm[r]) for r in rows])
+        x = self._output_bank().x
+        rows, v, a = rigid_seeds(
+            result.position_mm, result.velocity_mm_s, x[:, :, 2], others, result.initialised
+        )
         self.adaptive.seed(rows, v, a)
         if not self.adaptive.moving:
             return result  # the output is the still bank, which is not seeded

@@ -8,7 +8,7 @@ import pytest
 from kf_clients.sim.scenarios.fast import FAST_GEOMETRY_MM
 from kf_clients.sim.scenarios.motion import axis_angle
 from kf_clients.sim.scenarios.paper import PAPER_GEOMETRY_MM
-from kf_service.core.reacquire import Vouch, rigid_rate
+from kf_service.core.reacquire import FrameGate, Review, Vouch, review, rigid_rate
 
 R = np.array([0.0225, 0.0225, 0.0441])
 
@@ -75,3 +75,57 @@ def test_too_few_others_or_a_blind_direction_cannot_refute() -> None:
     paper = Vouch(PAPER_GEOMETRY_MM, R, 30.0)
     assert paper.judge(zp, 0, np.array([False, True, True, True])) is True
     assert paper.judge(zp, 0, np.array([False, True, True, True]), truth[0]) is None
+
+
+def frame_gate(**changes: object) -> FrameGate:
+    base: dict[str, object] = {
+        "rejected": [False],
+        "returning": [True],
+        "live": [True],
+        "missed": [True],
+        "stale": [False],
+        "spike_allowed": [True],
+        "fast": False,
+    }
+    base.update(changes)
+    return FrameGate(**base)  # type: ignore[arg-type]
+
+
+def test_review_keeps_a_rejected_fiducial_the_geometry_vouches_for() -> None:
+    kept = review(frame_gate(returning=[False], rejected=[True]), lambda row, against: True)
+    assert kept.rejected == [False] and kept.restart == [False]
+    cannot = frame_gate(returning=[False], rejected=[True])
+    assert review(cannot, lambda row, against: None).rejected == [True]
+    assert review(cannot._replace(fast=True), lambda row, against: None).rejected == [False]
+    assert review(cannot, lambda row, against: False).rejected == [True]
+
+
+def test_review_restarts_a_missed_return_and_trusts_it_where_vouched() -> None:
+    asked: list[tuple[int, bool]] = []
+
+    def vouched(row: int, against: bool) -> bool | None:
+        asked.append((row, against))
+        return True
+
+    out = review(frame_gate(), vouched)
+    assert out == Review([False], [True], [0]) and asked == [(0, True)]
+    taken = review(frame_gate(), lambda row, against: None)
+    assert taken == Review([False], [True], [])  # nothing can tell: taken, not trusted
+    # A stale prediction that happens to be near: only the measurement is asked.
+    asked.clear()
+    stale = review(frame_gate(missed=[False], stale=[True]), vouched)
+    assert stale == Review([False], [True], [0]) and asked == [(0, False)]
+    assert review(frame_gate(missed=[False]), vouched) == Review([False], [False], [])
+
+
+def test_review_rejects_a_refuted_return_only_while_the_gate_may() -> None:
+    refuted = review(frame_gate(), lambda row, against: False)
+    assert refuted == Review([True], [False], [])
+    lasting = review(frame_gate(spike_allowed=[False]), lambda row, against: False)
+    assert lasting == Review([False], [True], [])  # taken, untrusted
+
+
+def test_review_trusts_a_dropped_filters_return_where_its_measurement_agrees() -> None:
+    dropped = frame_gate(live=[False])
+    assert review(dropped, lambda row, against: True) == Review([False], [False], [0])
+    assert review(dropped, lambda row, against: False) == Review([False], [False], [])
