@@ -12,8 +12,9 @@ so that a covered or spiking fiducial cannot answer alone:
   its median over fiducials. A consistent filter's innovations are white (``ρ ≈ 0``); a
   filter that lags keeps missing on the same side (``ρ → 1``). The ratio does not depend
   on the noise's scale, so it sees a lag that is small against the configured ``R``
-  but large against the tracker's real noise: a 0.03 mm lag under 0.02 mm of noise with
-  ``R`` configured as 0.15² mm² gives ``ρ ≈ 0.7`` while its NIS is 0.04. That is a slow
+  but large against the tracker's real noise: ``ρ ≈ b² / (b² + σ²)`` for a lag ``b``
+  under noise ``σ``, so 0.03 mm per axis under 0.02 mm of noise gives ``ρ ≈ 0.7``
+  while its NIS, with ``R`` configured as 0.15² mm², is about 0.2. That is a slow
   drift, which the NIS cannot tell from stillness.
 
 Units: NIS and ``ρ`` are dimensionless; innovations mm.
