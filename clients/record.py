@@ -19,7 +19,8 @@ from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 
-from kf_service.transport import Bus, BusError, add_bus_arguments, settings_from_args
+from kf_service.bus_flags import add_bus_arguments, settings_from_args
+from kf_service.transport import Bus, BusError
 from kf_service.wire import DEFAULT_PREFIX, STREAMS
 
 from .recording import (

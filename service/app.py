@@ -1,4 +1,4 @@
-"""The daemon's wiring: bus in, ingest, one worker, pipeline, bus out, metrics.
+"""The daemon's wiring: bus in, ingest, one worker, pipelines, bus out, metrics.
 
 Two kinds of thread touch a frame, and only the first is Zenoh's:
 
@@ -22,13 +22,13 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable
 from functools import partial
 
 import msgspec
 
-from .assembly import build_tracker
+from .alert_out import AlertSender
 from .config import LoadedConfig
 from .ingest import Inbox, Ingest, Taken
 from .pipeline import ArrayPipeline
@@ -36,20 +36,18 @@ from .ratelimit import RateLimitedLog
 from .serving import Serving
 from .shard import EVERY_STREAM, Shard
 from .state import ReplyBudget, service_state
-from .streams import Stream, StreamPublisher
+from .streams import Stream, StreamPublisher, new_pipeline
 from .telemetry import Metrics, StreamCounts
+from .tool_intake import ToolIntake
 from .tools import ToolBook
 from .transport import Bus, QueryInbox
 from .wire import (
     RAW_DECODER,
     Alert,
-    KeyExpressionError,
     RejectReason,
     ServiceState,
-    alert_key,
     encode,
     liveliness_key,
-    parse_stream_key,
     state_key,
     stream_key,
 )
@@ -58,8 +56,6 @@ log = logging.getLogger("kf_service")
 
 #: Queries on the state key held for the worker at most (Zenoh's ring drops the oldest).
 QUERY_RING = 16
-#: Tool definitions waiting for the worker at most (the oldest are dropped beyond).
-TOOL_QUEUE = 256
 #: How often the gauges are refreshed, s.
 GAUGE_PERIOD_S = 0.5
 #: Lines per window (10 s) that a kind of normal event may log: alert edges, restarts,
@@ -110,10 +106,15 @@ class Service:
         self.serving = Serving(self.prefix, instance, shard, standby)
         self.ingest.serving = False  # until the role says so (at the first tick)
         self._streams: dict[str, Stream] = {}
-        self._tools = ToolBook(config.arrays, config.limits.max_streams)
-        #: Tool definitions heard, waiting for the worker (a few per tracker: rare).
-        self._tool_inbox: deque[tuple[str, bytes]] = deque(maxlen=TOOL_QUEUE)
+        self._intake = ToolIntake(
+            self.prefix,
+            ToolBook(config.arrays, config.limits.max_streams),
+            metrics,
+            self._events,
+            self._log,
+        )
         self._bus: Bus | None = None
+        self._alerts_out: AlertSender | None = None
         self._queries: QueryInbox | None = None
         self._started_ns = clock()
         stale_s = config.alerts.stale_after_s
@@ -128,6 +129,7 @@ class Service:
     def attach(self, bus: Bus) -> None:
         """Subscribe to raw frames and declare the liveliness token and state queryable."""
         self._bus = bus
+        self._alerts_out = AlertSender(bus, self.prefix, self.metrics, self._events)
         limit = self.config.limits.max_payload_bytes
         bus.subscribe(
             f"{self.prefix}/raw/**",
@@ -141,8 +143,8 @@ class Service:
         # Tool definitions: those published from now on, and those published before
         # (their trackers answer queries). Both wait in a small queue for the worker.
         tools = f"{self.prefix}/geometry/**"
-        bus.subscribe(tools, self._heard_tool, max_bytes=limit)
-        bus.ask(tools, self._heard_tool)
+        bus.subscribe(tools, self._intake.heard, max_bytes=limit)
+        bus.ask(tools, self._intake.heard)
         bus.liveliness_token(liveliness_key(self.prefix, self.instance))
         self.serving.attach(bus)
         self._serve_or_step_down()
@@ -167,10 +169,6 @@ class Service:
             self._streams.clear()
             log.warning("stepped down: another instance serves shard %s", self.serving.shard)
 
-    def _heard_tool(self, key: str, payload: bytes) -> None:
-        """A tool definition (Zenoh's thread): filed for the worker."""
-        self._tool_inbox.append((key, payload))
-
     def serve(self, stop: threading.Event) -> None:
         """The worker: frames in turn, the timer's work between them, until ``stop``."""
         next_tick_ns = self._clock()
@@ -190,7 +188,7 @@ class Service:
         taken = self.ingest.take(wait_s)
         # Tool definitions before the frame: a tracker sends its tools first, and Zenoh
         # delivered them first (they may have come while the worker waited for this).
-        if self._tool_inbox:
+        if self._intake.pending:
             self._take_tools()
         if taken is None:
             return False
@@ -278,37 +276,14 @@ class Service:
 
     def _pipeline(self, tracker: str, array: str) -> ArrayPipeline:
         """A new pipeline for ``tracker/array``, with the geometry the tool book gives."""
-        geometry, _source = self._tools.geometry(tracker, array)
-        # The configuration as this stream sees it: its own geometry, or none.
-        config = self.config.model_copy(update={"arrays": () if geometry is None else (geometry,)})
-        return ArrayPipeline(
-            tracker,
-            array,
-            config,
-            lambda ids: build_tracker(config, array, ids),
-            fixed_ids=list(geometry.fiducials) if geometry is not None else None,
-            instance=self.instance,
-        )
+        geometry, _source = self._intake.book.geometry(tracker, array)
+        return new_pipeline(self.config, tracker, array, geometry, self.instance)
 
     def _take_tools(self) -> None:
         """Take the tool definitions heard; a stream whose geometry changes restarts."""
-        while self._tool_inbox:
-            key, payload = self._tool_inbox.popleft()
-            try:
-                tracker, array = parse_stream_key(self.prefix, "geometry", key)
-            except KeyExpressionError as exc:
-                self.metrics.tool_definitions.labels(outcome="refused").inc()
-                self._log.warning("tool", str(exc))
-                continue
-            heard = self._tools.offer(tracker, array, payload)
-            outcome = "accepted" if heard.accepted else "refused"
-            self.metrics.tool_definitions.labels(outcome=outcome).inc()
-            if heard.accepted:
-                self._events.info("tool", heard.message)
-            else:
-                self._log.warning("tool", heard.message)
+        for tracker, array in self._intake.take():
             stream = self._streams.get(stream_key(self.prefix, "raw", tracker, array))
-            if heard.changed and stream is not None:
+            if stream is not None:
                 self._publish_alerts(stream, stream.pipeline.forget("tool definition changed"))
                 stream.pipeline = self._pipeline(tracker, array)
                 stream.shed_pending = 0
@@ -323,22 +298,9 @@ class Service:
         self._log.warning(reason, f"{key[:200]}: {detail}")
 
     def _publish_alerts(self, stream: Stream, alerts: list[Alert]) -> None:
-        assert self._bus is not None
-        pipeline = stream.pipeline
-        for alert in alerts:
-            if alert.active and not alert.repeat:
-                self.metrics.alerts.labels(kind=alert.kind).inc()
-            where = alert_key(
-                self.prefix, pipeline.tracker_name, pipeline.array_name, alert.fiducial
-            )
-            self._bus.put(where, encode(alert))
-            if not alert.repeat:
-                fiducial = "" if alert.fiducial is None else f"/{alert.fiducial}"
-                self._events.info(
-                    "alert",
-                    f"{'raised' if alert.active else 'cleared'} alert {alert.kind} "
-                    f"{pipeline.tracker_name}/{pipeline.array_name}{fiducial}: {alert.message}",
-                )
+        if alerts:
+            assert self._alerts_out is not None
+            self._alerts_out.send(stream.pipeline, alerts)
 
     # -- between frames ------------------------------------------------------------------
 
@@ -370,8 +332,7 @@ class Service:
         alerts = stream.pipeline.on_tick(now_ns)
         if repeat:
             alerts += stream.pipeline.repeats()
-        if alerts:
-            self._publish_alerts(stream, alerts)
+        self._publish_alerts(stream, alerts)
 
     def _drop(self, inbox: Inbox, now_ns: int) -> None:
         """Drop an evicted stream: clear its alerts, undeclare its publisher."""
@@ -411,7 +372,7 @@ class Service:
         """The state reply now (``state.service_state``)."""
         return service_state(
             [s.pipeline for s in self._streams.values()],
-            self._tools,
+            self._intake.book,
             instance=self.instance,
             uptime_s=(self._clock() - self._started_ns) * 1e-9,
             config_digest=self.digest,

@@ -20,11 +20,12 @@ from prometheus_client import CollectorRegistry
 
 from . import __version__
 from .app import Service, run
+from .bus_flags import add_bus_arguments, settings_from_args
 from .config import ConfigError, load_config
 from .ratelimit import RateLimitedLog
 from .shard import EVERY_STREAM, Shard
 from .telemetry import Metrics, serve
-from .transport import Bus, BusError, add_bus_arguments, settings_from_args
+from .transport import Bus, BusError
 
 _INSTANCE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 #: Zenoh's own message limit is the payload limit plus this, bytes: room for the key

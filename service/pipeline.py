@@ -1,4 +1,4 @@
-"""One (tracker, array) stream: sequence rules, the tracker, and alert state.
+"""One (tracker, array) stream: sequence rules, the tracker, the published frame.
 
 ``ArrayPipeline.on_frame(frame, arrival_ns, shed)`` decides whether a RawFrame is
 accepted, steps the array's numeric tracker (``service/core``), and returns what
@@ -6,7 +6,8 @@ happened: the FilteredFrame to publish, alert edges, rejection reason, frames dr
 restarts. ``on_shed`` hears of frames the service shed (``overload``), ``on_tick(now_ns)``
 raises ``stale`` and clears ``overload``, ``repeats`` gives the active alerts again. No
 I/O and no clock of its own: the app passes times in and publishes and counts what
-comes out, so every rule here is unit-tested frame by frame.
+comes out, so every rule here is unit-tested frame by frame. The alert rules are
+``stream_alerts.StreamAlerts``'s.
 
 A rejected frame changes nothing, not even the expected seq.
 """
@@ -17,7 +18,6 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
@@ -32,11 +32,10 @@ from .acceptance import (
 )
 from .config import ServiceConfig
 from .core.tracker import ArrayTracker, FiducialStatus, TrackResult
+from .stream_alerts import StreamAlerts
 from .wire import (
-    SEVERITY,
     STATUSES,
     Alert,
-    AlertKind,
     ArrayState,
     FiducialState,
     FilteredFiducial,
@@ -66,17 +65,6 @@ class FrameOutcome:
     ignored_ids: list[int] = field(default_factory=list)
 
 
-@dataclass
-class _FiducialTrack:
-    """Alert bookkeeping of one fiducial (its filter lives in the tracker)."""
-
-    seen_before: bool = False
-    absent_frames: int = 0
-    missing: bool = False
-    lost: bool = False
-    occluded: bool = False
-
-
 class ArrayPipeline:
     """The state of one (tracker, array) stream.
 
@@ -98,11 +86,7 @@ class ArrayPipeline:
         self.tracker_name = tracker_name
         self.array_name = array_name
         self.instance = instance
-        self._alerts_cfg = config.alerts
-        self._overload_clear_ns = round(config.overload.clear_after_s * 1e9)
-        #: Frames shed while ``overload`` is active, and when the last one was (ns).
-        self._shed_run = 0
-        self._last_shed_ns: int | None = None
+        self.alerts = StreamAlerts(config, instance)
         self._make_tracker = make_tracker
         #: The configured geometry's ids: then these are the rows, and others are ignored.
         self._fixed_ids = list(fixed_ids) if fixed_ids else None
@@ -111,19 +95,10 @@ class ArrayPipeline:
         self.ids: list[int] = []
         self._row: dict[int, int] = {}
         self._tracker: ArrayTracker | None = None
-        self._tracks: list[_FiducialTrack] = []
         self.last_seq = -1
         self.last_t_ns = 0
         self.last_arrival_ns: int | None = None
         self._status: list[Status] = []
-        self._stale = False
-        self._geometry = False
-        #: Some fiducial is absent, pending an alert, or not yet seen: check absences.
-        self._absence_state = True
-        #: Some fiducial is flagged occluded: check its edges every frame.
-        self._any_occluded = False
-        #: Active alerts by (kind, fiducial); the state queryable lists them.
-        self.active: dict[tuple[str, int | None], Alert] = {}
         #: The next filtered frame is the first of these filters (``restarted``).
         self._fresh = True
 
@@ -154,17 +129,16 @@ class ArrayPipeline:
                 return outcome
             gap = None  # the stream has clearly moved on: start again from here
         self._resync = (0, -1, 0)
+        at = (frame.seq, frame.t_ns)
         if gap is None:  # the tracker restarted: begin again from this frame
             outcome.restarted = True
-            outcome.alerts += self._clear_all(frame, "stream restarted")
+            outcome.alerts += self.alerts.clear_all(at, "stream restarted")
             self._reset_stream()
             gap = 0
         gap = max(gap - shed, 0)  # shed frames were received: not dropped, not absences
         outcome.dropped = gap
         dt_s = (frame.t_ns - self.last_t_ns) * 1e-9 if self.last_seq >= 0 else 1.0
-        if self._stale:
-            self._stale = False
-            outcome.alerts.append(self._edge(frame, "stale", None, False, None, "frames again"))
+        outcome.alerts += self.alerts.frames_again(at)
         self._ensure_rows(ids)
         if ids == self.ids:  # the usual frame: every fiducial listed, in the usual order
             z_mm, seen = z_frame, seen_frame
@@ -174,11 +148,14 @@ class ArrayPipeline:
             z_mm[rows] = z_frame
             seen = np.isfinite(z_mm[:, 0]).tolist()
             all_seen = all(seen)
-        if self._absence_state or not all_seen:
-            outcome.alerts += self._absence_alerts(frame, seen, gap)
         assert self._tracker is not None
+        if self.alerts.absence_pending or not all_seen:
+            alerts, lost_rows = self.alerts.absences(at, self.ids, seen, gap)
+            outcome.alerts += alerts
+            if lost_rows.any():  # their filters are dropped, to restart when seen again
+                self._tracker.reset(lost_rows)
         result = self._tracker.step(z_mm, dt_s)
-        outcome.alerts += self._result_alerts(frame, result)
+        outcome.alerts += self.alerts.judgement(at, self.ids, result)
         outcome.filtered = self._filtered(frame, result)
         self.last_seq, self.last_t_ns = frame.seq, frame.t_ns
         self.last_arrival_ns = arrival_ns
@@ -186,41 +163,30 @@ class ArrayPipeline:
 
     def on_shed(self, now_ns: int, frames: int) -> list[Alert]:
         """``frames`` of this stream were shed at ``now_ns``: raises ``overload``."""
-        self._last_shed_ns = now_ns
-        self._shed_run += frames
-        if ("overload", None) in self.active:
-            return []
-        message = "frames shed: they came faster than they could be filtered in time"
-        return [self._edge(None, "overload", None, True, float(self._shed_run), message)]
+        return self.alerts.shed(self._last, now_ns, frames)
 
     def on_tick(self, now_ns: int) -> list[Alert]:
         """Raise ``stale`` if no frame arrived for ``stale_after_s``, and clear ``overload``
         after ``overload.clear_after_s`` without a shed frame (service clock)."""
-        alerts = []
-        shed_ns = self._last_shed_ns
-        if shed_ns is not None and now_ns - shed_ns >= self._overload_clear_ns:
-            self._last_shed_ns, self._shed_run = None, 0
-            if ("overload", None) in self.active:
-                message = f"no frame shed for {(now_ns - shed_ns) * 1e-9:.1f} s"
-                alerts.append(self._edge(None, "overload", None, False, 0.0, message))
-        if self._stale or self.last_arrival_ns is None:
-            return alerts
-        silent_s = (now_ns - self.last_arrival_ns) * 1e-9
-        if silent_s < self._alerts_cfg.stale_after_s:
-            return alerts
-        self._stale = True
-        message = f"no frame for {silent_s * 1e3:.0f} ms"
-        alerts.append(self._edge(None, "stale", None, True, round(silent_s, 6), message))
-        return alerts
+        return self.alerts.tick(self._last, now_ns, self.last_arrival_ns)
 
     def repeats(self) -> list[Alert]:
-        """Every active alert again, marked ``repeat`` (``overload`` with its count now)."""
-        out = []
-        for (kind, _fiducial), alert in self.active.items():
-            if kind == "overload":
-                alert = msgspec.structs.replace(alert, value=float(self._shed_run))
-            out.append(msgspec.structs.replace(alert, repeat=True))
-        return out
+        """Every active alert again, marked ``repeat``."""
+        return self.alerts.repeats()
+
+    def forget(self, message: str) -> list[Alert]:
+        """The clear edges of every active alert, for a stream the service drops."""
+        return self.alerts.clear_all(self._last, message)
+
+    @property
+    def active(self) -> dict[tuple[str, int | None], Alert]:
+        """Active alerts by (kind, fiducial)."""
+        return self.alerts.active
+
+    @property
+    def _last(self) -> tuple[int, int]:
+        """(seq, t_ns) of the last accepted frame: where edges between frames belong."""
+        return self.last_seq, self.last_t_ns
 
     def state(self) -> ArrayState:
         """This stream for the service's state reply."""
@@ -298,10 +264,10 @@ class ArrayPipeline:
 
     def _reset_stream(self) -> None:
         self._fresh = True
-        self.ids, self._row, self._tracker, self._tracks = [], {}, None, []
+        self.ids, self._row, self._tracker = [], {}, None
         self.last_seq, self.last_t_ns = -1, 0
         self._status = []
-        self._any_occluded = False
+        self.alerts.reset()
 
     def _ensure_rows(self, ids: list[int]) -> None:
         """Give every fiducial id a row; a new id rebuilds the tracker with all ids."""
@@ -313,123 +279,8 @@ class ArrayPipeline:
         self.ids = self.ids + new
         self._row = {fid: row for row, fid in enumerate(self.ids)}
         self._tracker = self._make_tracker(self.ids)
-        self._tracks = self._tracks + [_FiducialTrack() for _ in new]
-        for track in self._tracks:  # every filter restarts with the new tracker
-            track.absent_frames = 0
+        self.alerts.added(len(new))  # every filter restarts with the new tracker
         self._status = ["lost"] * len(self.ids)
-        self._absence_state = True
-
-    # -- alerts -------------------------------------------------------------------------
-
-    def _edge(
-        self,
-        frame: RawFrame | None,
-        kind: AlertKind,
-        fiducial: int | None,
-        active: bool,
-        value: float | None,
-        message: str,
-    ) -> Alert:
-        """An alert edge on ``frame`` (None: the last accepted one); tracks what is active."""
-        alert = Alert(
-            seq=frame.seq if frame is not None else self.last_seq,
-            t_ns=frame.t_ns if frame is not None else self.last_t_ns,
-            kind=kind,
-            active=active,
-            fiducial=fiducial,
-            severity=SEVERITY[kind],
-            value=value,
-            message=message,
-            instance=self.instance,
-        )
-        if active:
-            self.active[(kind, fiducial)] = alert
-        else:
-            self.active.pop((kind, fiducial), None)
-        return alert
-
-    def _absence_alerts(self, frame: RawFrame, seen: list[bool], gap: int) -> list[Alert]:
-        """``missing`` and ``lost`` edges; resets the filters of newly lost fiducials.
-
-        Only called when a fiducial is absent now or was absent before: a frame with
-        everything seen and nothing pending has no edges to find.
-        """
-        cfg = self._alerts_cfg
-        alerts: list[Alert] = []
-        lost_rows = np.zeros(len(self.ids), dtype=bool)
-        for row, (fid, track) in enumerate(zip(self.ids, self._tracks, strict=True)):
-            if seen[row]:
-                track.absent_frames = 0
-                if track.missing:
-                    track.missing = False
-                    alerts.append(self._edge(frame, "missing", fid, False, None, "seen again"))
-                if track.lost:
-                    track.lost = False
-                    alerts.append(self._edge(frame, "lost", fid, False, None, "re-acquired"))
-                track.seen_before = True
-                continue
-            if not track.seen_before:
-                continue
-            track.absent_frames += 1 + gap
-            if not track.missing and track.absent_frames >= cfg.missing_after_frames:
-                track.missing = True
-                alerts.append(
-                    self._edge(
-                        frame, "missing", fid, True, float(track.absent_frames),
-                        f"not seen for {track.absent_frames} frames",
-                    )
-                )  # fmt: skip
-            if not track.lost and track.absent_frames > cfg.lost_after_frames:
-                track.lost = True
-                lost_rows[row] = True
-                alerts.append(
-                    self._edge(
-                        frame, "lost", fid, True, float(track.absent_frames),
-                        f"coasted {track.absent_frames} frames: filter dropped",
-                    )
-                )  # fmt: skip
-        if lost_rows.any():
-            assert self._tracker is not None
-            self._tracker.reset(lost_rows)
-        self._absence_state = any(t.absent_frames or t.missing or t.lost for t in self._tracks)
-        self._absence_state |= not all(t.seen_before for t in self._tracks)
-        return alerts
-
-    def _result_alerts(self, frame: RawFrame, result: TrackResult) -> list[Alert]:
-        """``occluded`` and ``geometry`` edges from the tracker's judgement."""
-        alerts: list[Alert] = []
-        if result.occluded is not None and (self._any_occluded or result.occluded.any()):
-            shift = result.occlusion_shift_mm
-            for row, (fid, track) in enumerate(zip(self.ids, self._tracks, strict=True)):
-                now = bool(result.occluded[row])
-                if now == track.occluded:
-                    continue
-                track.occluded = now
-                value = None
-                if now and shift is not None and math.isfinite(shift[row]):
-                    value = round(float(shift[row]), 4)
-                message = f"shifted by {value} mm" if now else "no longer shifted"
-                alerts.append(self._edge(frame, "occluded", fid, now, value, message))
-            self._any_occluded = bool(result.occluded.any())
-        if result.geometry_alarm != self._geometry:
-            self._geometry = result.geometry_alarm
-            fre = result.pose.fre_mm if result.pose is not None else None
-            value = round(fre, 4) if fre is not None and math.isfinite(fre) else None
-            message = "fit residual above limit" if self._geometry else "fit residual back in limit"
-            alerts.append(self._edge(frame, "geometry", None, self._geometry, value, message))
-        return alerts
-
-    def forget(self, message: str) -> list[Alert]:
-        """The clear edges of every active alert, for a stream the service drops."""
-        return self._clear_all(None, message)
-
-    def _clear_all(self, frame: RawFrame | None, message: str) -> list[Alert]:
-        cleared = [
-            self._edge(frame, alert.kind, alert.fiducial, False, None, message)
-            for alert in list(self.active.values())
-        ]
-        self._stale = self._geometry = False
-        return cleared
 
     # -- the published frame ---------------------------------------------------------------
 

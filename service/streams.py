@@ -4,9 +4,32 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .assembly import build_tracker
+from .config import ArrayConfig, ServiceConfig
 from .pipeline import ArrayPipeline
 from .telemetry import StreamCounts
 from .transport import Bus, Publisher
+
+
+def new_pipeline(
+    config: ServiceConfig,
+    tracker: str,
+    array: str,
+    geometry: ArrayConfig | None,
+    instance: str,
+) -> ArrayPipeline:
+    """A new pipeline for ``tracker/array`` with ``geometry`` (from the YAML or the
+    tracker's tool definition), or none."""
+    # The configuration as this stream sees it: its own geometry, or none.
+    seen = config.model_copy(update={"arrays": () if geometry is None else (geometry,)})
+    return ArrayPipeline(
+        tracker,
+        array,
+        seen,
+        lambda ids: build_tracker(seen, array, ids),
+        fixed_ids=list(geometry.fiducials) if geometry is not None else None,
+        instance=instance,
+    )
 
 
 class StreamPublisher:

@@ -1,9 +1,9 @@
 """The bus: the only module in ``service/`` that imports zenoh.
 
-It opens a session from the flags every kf command shares (``--mode``, ``--listen``,
-``--connect``, ``--zenoh-config``) and the daemon's ``zenoh`` configuration section,
-and hands out the few things the service and its clients use: publishers,
-subscribers with a callback, liveliness tokens and subscribers, and queryables.
+It opens a session from ``BusSettings`` (the daemon's ``zenoh`` section and the flags
+every kf command shares, ``bus_flags.py``), and hands out the few things the service
+and its clients use: publishers, subscribers with a callback, liveliness tokens and
+subscribers, and queryables.
 Everything is undeclared when the session closes.
 
 Nothing here blocks on a consumer: every put uses congestion control DROP, and a
@@ -12,12 +12,10 @@ full link makes Zenoh drop after ``DEFAULT_WAIT_BEFORE_DROP_US`` rather than wai
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -44,8 +42,6 @@ __all__ = [
     "Mode",
     "Publisher",
     "QueryInbox",
-    "add_bus_arguments",
-    "settings_from_args",
     "zenoh_config",
 ]
 
@@ -55,67 +51,6 @@ RETRY_CONNECT_S = 0.2
 
 class BusError(RuntimeError):
     """The Zenoh session could not be opened or configured."""
-
-
-def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the Zenoh flags every kf command shares."""
-    group = parser.add_argument_group("bus (Eclipse Zenoh)")
-    group.add_argument(
-        "--mode",
-        choices=["peer", "client"],
-        default=None,
-        help="Zenoh mode (default: peer, or the Zenoh config file's)",
-    )
-    group.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        metavar="EP",
-        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    group.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="EP",
-        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    group.add_argument(
-        "--zenoh-config",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="a Zenoh JSON5 configuration (TLS, router, access); its settings win over "
-        "the defaults, --listen and --connect add endpoints",
-    )
-
-
-def settings_from_args(args: argparse.Namespace, base: BusSettings | None = None) -> BusSettings:
-    """``base`` (from a config file, or the defaults) with the command-line flags added.
-
-    Endpoints given on the command line are added to the configured ones; an endpoint
-    named on the command line also turns multicast scouting off, so ``--connect`` to a
-    known peer does not wander onto the site network. ``--zenoh-config`` replaces the
-    base's Zenoh file.
-    """
-    base = base or BusSettings()
-    explicit = bool(args.listen or args.connect)
-    scouting = base.multicast_scouting
-    if explicit:
-        scouting = False
-    config_file = getattr(args, "zenoh_config", None) or base.config_file
-    return BusSettings(
-        mode=args.mode or base.mode,
-        listen=base.listen + tuple(args.listen),
-        connect=base.connect + tuple(args.connect),
-        multicast_scouting=scouting,
-        low_latency=base.low_latency,
-        lease_ms=base.lease_ms,
-        keep_alive=base.keep_alive,
-        max_message_bytes=base.max_message_bytes,
-        config_file=config_file,
-        wait_for_router=base.wait_for_router,
-    )
 
 
 def _insert(config: zenoh.Config, key: str, value: object) -> None:

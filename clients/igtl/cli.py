@@ -15,7 +15,8 @@ import sys
 
 from prometheus_client import CollectorRegistry
 
-from kf_service.transport import Bus, BusError, add_bus_arguments, settings_from_args
+from kf_service.bus_flags import add_bus_arguments, settings_from_args
+from kf_service.transport import Bus, BusError
 from kf_service.wire import DEFAULT_PREFIX
 
 from .alerts import AlertBoard

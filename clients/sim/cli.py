@@ -25,7 +25,8 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 
-from kf_service.transport import Bus, BusError, add_bus_arguments, settings_from_args
+from kf_service.bus_flags import add_bus_arguments, settings_from_args
+from kf_service.transport import Bus, BusError
 from kf_service.wire import DEFAULT_PREFIX
 
 from .lockstep import Lockstep

@@ -33,7 +33,8 @@ import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
-from kf_service.transport import Bus, BusSettings, settings_from_args
+from kf_service.bus_flags import settings_from_args
+from kf_service.transport import Bus, BusSettings
 from kf_service.wire import ALERT_DECODER, FILTERED_DECODER, liveliness_key, stream_key
 
 from ..analysis import error_table

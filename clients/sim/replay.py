@@ -19,7 +19,8 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
-from kf_service.transport import Bus, settings_from_args
+from kf_service.bus_flags import settings_from_args
+from kf_service.transport import Bus
 from kf_service.wire import stream_key
 
 from .lockstep import Lockstep
