@@ -72,11 +72,6 @@ class Inbox:
         self.stream: Any = None
 
 
-#: What ``_new_inbox`` returns for another shard's key (evicted: never filed).
-_FOREIGN = Inbox("", "", "", StreamCounts())
-_FOREIGN.evicted = True
-
-
 class Taken(NamedTuple):
     """A frame the worker took: its stream, bytes, arrival (monotonic ns) and how many
     frames of the stream were replaced (shed) since the previous one taken."""
@@ -148,8 +143,6 @@ class Ingest:
                 self._inboxes.move_to_end(key)
             else:
                 inbox, refused = self._new_inbox(key, arrival_ns)
-            if inbox is not None and inbox.evicted:  # another shard's: ignored
-                return
             if inbox is not None:
                 inbox.counts.received += 1
                 inbox.last_arrival_ns = arrival_ns
@@ -185,8 +178,8 @@ class Ingest:
         if self._owns is not None and not self._owns(tracker, array):
             if len(self._foreign) >= FOREIGN_KEYS:
                 self._foreign.clear()
-            self._foreign.add(key)
-            return _FOREIGN, None
+            self._foreign.add(key)  # another shard's: ignored, not counted
+            return None, None
         if len(self._inboxes) >= self._max_streams:
             oldest = next(iter(self._inboxes.values()))
             if arrival_ns - oldest.last_arrival_ns < self._forget_after_ns:

@@ -166,3 +166,21 @@ def test_nothing_is_taken_after_close() -> None:
     ingest.close()
     ingest.offer("kf/raw/cam/femur", raw(0))
     assert ingest.take(0.0) is None and ingest.inboxes() == []
+
+
+def test_another_shards_streams_are_ignored_and_not_counted() -> None:
+    clock, refusals = Clock(), Refusals()
+    unassigned = StreamCounts()
+    ingest = Ingest(
+        "kf", StreamCounts, unassigned, refusals, 8, 10**9, clock,
+        owns=lambda _tracker, array: array != "theirs",
+    )  # fmt: skip
+    for seq in range(3):
+        ingest.offer("kf/raw/cam/theirs", raw(seq))
+        ingest.offer("kf/raw/cam/mine", raw(seq))
+    assert [i.array for i in ingest.inboxes()] == ["mine"]
+    assert ingest.inboxes()[0].counts.received == 3
+    assert unassigned.received == 0 and not refusals.seen
+    ingest.serving = False  # a standby files nothing at all
+    ingest.offer("kf/raw/cam/mine", raw(3))
+    assert ingest.inboxes()[0].counts.received == 3
