@@ -234,10 +234,11 @@ class ArrayTracker:
                 # Every prediction within the gate (a NaN fails too): nothing to reject.
                 if self._any_over or not _within(nis_pred, gate.nis_gate):
                     rejected = self._gate(nis_pred, gate, frame)
-                    review = self.vouch is not None or (
+                    # Rejections the geometry (or the fast model) may overrule.
+                    reviewable = self.vouch is not None or (
                         self.adaptive is not None and self.adaptive.fast
                     )
-                    if gate.reacquire and (any(returning) or (any(rejected) and review)):
+                    if gate.reacquire and (any(returning) or (any(rejected) and reviewable)):
                         rejected = self._returns(
                             z_mm, seen, returning, prior.position_mm, nis_pred, rejected
                         )
