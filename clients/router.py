@@ -19,47 +19,18 @@ working directory, as for ``zenohd``.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import faulthandler
-import json
 import os
 import signal
 import sys
-import tempfile
 import threading
-from collections.abc import Iterator
 from pathlib import Path
 
-from kf_service.transport import Bus, BusError, BusSettings, zenoh_config
+from kf_service.transport import Bus, BusError, BusSettings, init_logging, zenoh_config
 
 #: How long the session may take to close after SIGTERM before the process exits
 #: anyway, s (the OS closes the sockets; a router keeps no state).
 CLOSE_TIMEOUT_S = 5.0
-
-
-@contextlib.contextmanager
-def listening_on(config_file: Path, endpoints: list[str]) -> Iterator[Path]:
-    """The Zenoh file to open: ``config_file`` itself, or with ``endpoints`` given, a
-    temporary copy of its settings whose listen endpoints are exactly ``endpoints``.
-
-    The transport adds command-line endpoints to a file's own, which is right for
-    clients; a router told where to listen must not also open the file's port. The copy
-    is Zenoh's own rendering of the parsed file (every setting, the access control
-    included), removed once the session has read it.
-
-    Raises:
-        BusError: Zenoh refuses the file or an endpoint.
-    """
-    parsed = zenoh_config(BusSettings(mode="router", config_file=config_file))
-    if not endpoints:
-        yield config_file
-        return
-    settings = json.loads(str(parsed))
-    settings["listen"]["endpoints"] = endpoints
-    with tempfile.TemporaryDirectory(prefix="kf-router-") as folder:
-        copy = Path(folder) / "router.json"
-        copy.write_text(json.dumps(settings))
-        yield copy
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,16 +58,22 @@ def main(argv: list[str] | None = None) -> int:
     except BusError as exc:
         print(f"kf-router: --listen: {exc}", file=sys.stderr)
         return 2
+    # --listen replaces the file's endpoints, as zenohd's does: a router told where to
+    # listen must not also open the file's port.
+    settings = BusSettings(
+        mode="router", config_file=args.config, listen=tuple(args.listen), listen_replaces=True
+    )
     try:
-        with listening_on(args.config, args.listen) as config_file:
-            try:
-                bus = Bus(BusSettings(mode="router", config_file=config_file))
-            except BusError as exc:
-                print(f"kf-router: {exc}", file=sys.stderr)
-                return 1
+        zenoh_config(settings)
     except BusError as exc:
         print(f"kf-router: {args.config}: {exc}", file=sys.stderr)
         return 2
+    init_logging()
+    try:
+        bus = Bus(settings)
+    except BusError as exc:
+        print(f"kf-router: {exc}", file=sys.stderr)
+        return 1
     # `kill -USR1 <pid>` writes every thread's Python stack to stderr (a hung router)
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     print("ready", flush=True)

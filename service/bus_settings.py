@@ -59,6 +59,8 @@ class BusSettings:
         config_file: a Zenoh JSON5 file for everything else (TLS, access, routers...).
         wait_for_router: in client mode, retry the first connection forever (every
             ``RETRY_CONNECT_S``) instead of failing when the router is not up yet.
+        listen_replaces: ``listen`` replaces the file's listen endpoints instead of
+            adding to them (a router told where to listen, as zenohd's ``--listen``).
     """
 
     mode: Mode | None = None
@@ -71,3 +73,4 @@ class BusSettings:
     max_message_bytes: int | None = None
     config_file: Path | None = None
     wait_for_router: bool = False
+    listen_replaces: bool = False

@@ -25,7 +25,7 @@ from .config import ConfigError, load_config
 from .ratelimit import RateLimitedLog
 from .shard import EVERY_STREAM, Shard
 from .telemetry import Metrics, serve
-from .transport import Bus, BusError
+from .transport import Bus, BusError, init_logging
 
 _INSTANCE = re.compile(r"^[A-Za-z0-9_.\-]+$")
 #: Zenoh's own message limit is the payload limit plus this, bytes: room for the key
@@ -163,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             raise _StoppedWaitingError
         waiting.info("waiting", f"waiting for the router ({error}); trying again every 0.2 s")
 
+    init_logging()
     try:
         bus = Bus(settings, on_wait=on_wait)
     except BusError as exc:

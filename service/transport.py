@@ -42,6 +42,7 @@ __all__ = [
     "Mode",
     "Publisher",
     "QueryInbox",
+    "init_logging",
     "zenoh_config",
 ]
 
@@ -57,12 +58,15 @@ def _insert(config: zenoh.Config, key: str, value: object) -> None:
     config.insert_json5(key, json.dumps(value))
 
 
-def _endpoints(config: zenoh.Config, key: str, added: tuple[str, ...]) -> None:
-    """Add ``added`` to the endpoint list at ``key`` (a file's list is kept)."""
+def _endpoints(
+    config: zenoh.Config, key: str, added: tuple[str, ...], replace: bool = False
+) -> None:
+    """Add ``added`` to the endpoint list at ``key`` (a file's list is kept, unless
+    ``replace``)."""
     if not added:
         return
     current = json.loads(config.get_json(key))
-    listed = current if isinstance(current, list) else []
+    listed = current if isinstance(current, list) and not replace else []
     _insert(config, key, [*listed, *[ep for ep in added if ep not in listed]])
 
 
@@ -104,7 +108,7 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         if chosen(settings.low_latency, DEFAULT_LOW_LATENCY):
             _insert(config, "transport/unicast/lowlatency", True)
             _insert(config, "transport/unicast/qos/enabled", False)
-        _endpoints(config, "listen/endpoints", settings.listen)
+        _endpoints(config, "listen/endpoints", settings.listen, settings.listen_replaces)
         _endpoints(config, "connect/endpoints", settings.connect)
     except Exception as exc:  # zenoh raises its own ZError for bad keys and values
         raise BusError(f"bad Zenoh configuration: {exc}") from exc
@@ -163,6 +167,13 @@ class QueryInbox:
             query.drop()
             answered += 1
         return answered
+
+
+def init_logging() -> None:
+    """Zenoh's own log at ``error``, or as ``RUST_LOG`` says (e.g.
+    ``RUST_LOG=zenoh::net::routing::interceptor::access_control=trace`` shows every
+    access-control denial). Called once by each command, at its start."""
+    zenoh.init_log_from_env_or("error")
 
 
 class Bus:
