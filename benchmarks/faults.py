@@ -570,6 +570,7 @@ def death(folder: Path, config: Path, repeats: int) -> tuple[list[Measured], lis
                     instance = f"faults-{mode}-{name.lower()}-{r}"
                     key = f"kf/service/{instance}"
                     with closing_all() as inner:
+                        bus_args: tuple[str, ...]
                         if mode == "client":
                             bus_args = ("--mode", "client", "--connect", router_ep)
                             tokens = tokens_via_router

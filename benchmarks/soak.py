@@ -56,8 +56,6 @@ from kf_service.wire import encode, stream_key
 
 RATE_HZ = 200.0
 ARRAYS = 4
-#: The occlusion scenario's own length, s (cover from 2 s to 4 s).
-TILE_S = 6.0
 
 
 def geometry_yaml(names: list[str]) -> str:
