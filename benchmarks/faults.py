@@ -9,19 +9,23 @@ the service a real ``kf-service`` subprocess; the tracker (one array of two fidu
 at 200 fps, seq +1 per frame) and the UI (a subscriber of ``kf/filtered/**`` and of the
 ``kf/service/*`` liveliness tokens) are Zenoh sessions of this process. Times are taken
 on this process's monotonic clock: a child's line (``ready``, ``ready:``) is stamped
-when a reader thread reads it from the child's pipe.
+when a reader thread reads it from the child's pipe, and a router's *return* is when its
+port appears in ``/proc/net/tcp`` (polled every millisecond, without connecting).
+``kf-router`` prints ``ready`` about 0.5 s after that (Zenoh's ``open`` in router mode
+waits ``scouting/delay`` once it listens and routes), so both references are printed.
 
 1. **late router**: the service starts in client mode before its router and logs
    ``waiting for the router``; the router starts 0.5-0.7 s later (a random phase of
-   the service's 0.2 s retry). Measured from the router's ``ready``: the service's
-   ``ready:`` (target: within 1 s) and the first filtered frame at a UI that, with the
-   tracker, connects right after the router's ``ready``.
+   the service's 0.2 s retry). Measured from the router's return and from its
+   ``ready``: the service's ``ready:`` (target: within 1 s), and from ``ready`` the
+   first filtered frame at a UI that, with the tracker, connects then.
 2. **router restart**: service, tracker and UI are clients of one router, which is
-   SIGKILLed, left down 1 s, and started again on the same port. Measured from the new
-   router's ``ready``: the first filtered frame at the UI (target 0.5 s). Loss: frames
-   the tracker sent that the service never received (a fresh array per repeat, counted
-   from its per-stream series once its last frame is in) beside the change of
-   ``kf_frames_dropped_total`` (the service's count from seq gaps): equal means exact.
+   SIGKILLed, left down ``--down-s`` (default 1 s), and started again on the same port.
+   Measured from the new router's return and from its ``ready``: the first filtered
+   frame at the UI (target 0.5 s). Loss: frames the tracker sent that the service never
+   received (a fresh array per repeat, counted from its per-stream series once its last
+   frame is in) beside the change of ``kf_frames_dropped_total`` (the service's count
+   from seq gaps): equal means exact.
 3. **death seen by a UI** watching ``kf/service/*``, with the service a client of a
    router and peer to peer with the UI: time from SIGKILL to the token's deletion
    (target 0.5 s), and from SIGSTOP (target 2 s, with the shipped lease); a SIGSTOPped
@@ -29,7 +33,7 @@ when a reader thread reads it from the child's pipe.
 
 Every child is ended by its PID (SIGTERM, then SIGKILL after 10 s).
 
-    python benchmarks/faults.py [--repeats 5] [--only late,restart,death]
+    python benchmarks/faults.py [--repeats 5] [--only late,restart,death] [--down-s 1]
 """
 
 from __future__ import annotations
