@@ -1,0 +1,1 @@
+"""Recorded outputs that restructures of the core must reproduce."""
