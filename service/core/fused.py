@@ -26,6 +26,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from .equations import AxisGain, predict_covariance, update_per_axis
 from .noise import ProcessNoise, transition_block
 
 FloatArray = NDArray[np.float64]
@@ -109,36 +110,6 @@ class Blocks(NamedTuple):
         return Blocks(a, noise.q_block(dt_s), template)
 
 
-class Gain(NamedTuple):
-    """What one step out of a posterior covariance ``P`` is, before its matrix is laid out.
-
-    Attributes:
-        k: the gain per axis, (3, 3): axis × ``[p, v, a]``.
-        s_mm2: the innovation variance per axis, (3,), mm².
-        p_next: the posterior covariance after the step, per axis, (3, 3, 3).
-        converged: the step moved the covariance by less than ``MERGE_RTOL``.
-    """
-
-    k: FloatArray
-    s_mm2: FloatArray
-    p_next: FloatArray
-    converged: bool
-
-    @staticmethod
-    def out_of(p: FloatArray, r_mm2: FloatArray, blocks: Blocks) -> Gain:
-        """The step out of the per-axis posterior ``p`` (3, 3, 3); ``r_mm2`` is (3,)."""
-        a = blocks.a
-        # P⁻ = A P Aᵀ + Q
-        p_prior = np.matmul(np.matmul(a, p), a.T) + blocks.q
-        # S = H P⁻ Hᵀ + R   (scalar per axis)
-        s = p_prior[:, 0, 0] + r_mm2
-        # K = P⁻ Hᵀ S⁻¹    (a 3-vector per axis)
-        k = p_prior[:, :, 0] / s[:, None]
-        # P = (I − K H) P⁻ = P⁻ − K (H P⁻)
-        p_next = p_prior - k[:, :, None] * p_prior[:, None, 0, :]
-        return Gain(k, s, p_next, has_converged(p, p_next))
-
-
 class FusedStep(NamedTuple):
     """One step of a single-covariance bank, laid out as one matrix.
 
@@ -176,10 +147,11 @@ class FusedStep(NamedTuple):
     @staticmethod
     def out_of(p: FloatArray, r_mm2: FloatArray, blocks: Blocks) -> FusedStep:
         """The step out of the per-axis posterior ``p`` (3, 3, 3); ``r_mm2`` is (3,)."""
-        return FusedStep.of(Gain.out_of(p, r_mm2, blocks), blocks)
+        gain = update_per_axis(predict_covariance(p, blocks.a, blocks.q), r_mm2)
+        return FusedStep.of(gain, blocks, has_converged(p, gain.p))
 
     @staticmethod
-    def of(gain: Gain, blocks: Blocks) -> FusedStep:
+    def of(gain: AxisGain, blocks: Blocks, converged: bool) -> FusedStep:
         """``gain`` laid out for ``blocks``' interval."""
         a, k, s = blocks.a, gain.k, gain.s_mm2
         g = blocks.template.copy()
@@ -189,8 +161,8 @@ class FusedStep(NamedTuple):
         flat[_GAIN_ROWS] = k.ravel()
         # S⁻¹ y beside y
         g[:, 15:] = blocks.template[:, 12:15] / s
-        std = np.sqrt(gain.p_next[:, 0, 0])
-        return FusedStep(g, gain.p_next, std, s, gain.converged, {})
+        std = np.sqrt(gain.p[:, 0, 0])
+        return FusedStep(g, gain.p, std, s, converged, {})
 
 
 class StartPath:

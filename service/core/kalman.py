@@ -48,6 +48,7 @@ from typing import NamedTuple, cast
 import numpy as np
 from numpy.typing import NDArray
 
+from .equations import predict_covariance, update_per_axis
 from .fused import MERGE_RTOL, WIDTH, Blocks, FusedStep, StartPath, start_path
 from .noise import ProcessNoise, transition_block
 
@@ -553,7 +554,7 @@ class FilterBank:
                 # Coasting: x⁻ = A x, P⁻ = A P Aᵀ + Q, and the group leaves any path.
                 out[rows, :9] = w[rows, :9].dot(blocks.template[:9, :9])
                 pg = pg if changed else pg.copy()
-                pg[g], changed = blocks.a @ pg[g] @ blocks.a.T + blocks.q, True
+                pg[g], changed = predict_covariance(pg[g], blocks.a, blocks.q), True
                 std_g[g] = np.sqrt(pg[g][:, 0, 0])
                 self._sources[g] = _Source()
         self._w = out
@@ -589,14 +590,9 @@ class FilterBank:
         # x⁻_k = A x_{k-1}   (per axis; uninitialised rows stay NaN; ``dot`` treats the
         # stack as one (3N, 3) BLAS product, cheaper than ``@`` over N small matrices)
         x[...] = x.dot(a.T)
-        # P⁻_k = A P_{k-1} Aᵀ + Q
-        pg_prior = a @ self.pg @ a.T + q
-        # S = H P⁻ Hᵀ + R   (scalar per axis: H picks the position of each block)
-        s_g = pg_prior[:, :, 0, 0] + self.r_mm2
-        # K = P⁻ Hᵀ S⁻¹    (a 3-vector per axis)
-        k_g = pg_prior[:, :, :, 0] / s_g[:, :, None]
-        # P = (I − K H) P⁻  = P⁻ − K (H P⁻): a rank-one downdate, symmetric by construction
-        pg_post = pg_prior - k_g[:, :, :, None] * pg_prior[:, :, None, 0, :]
+        # P⁻_k = A P_{k-1} Aᵀ + Q, then S, K and P per group and axis
+        pg_prior = predict_covariance(self.pg, a, q)
+        s_g, k_g, pg_post = update_per_axis(pg_prior, self.r_mm2)
 
         # Any non-finite coordinate means not seen: an inf must never enter a state.
         seen = cast(BoolArray, np.isfinite(z_mm).all(axis=1))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from .equations import predict_covariance, update
 from .noise import ProcessNoise, transition_block
 
 FloatArray = NDArray[np.float64]
@@ -87,21 +88,16 @@ class TextbookFilter:
         # x⁻_k = A x_{k-1}
         x_prior = A @ self.x
         # P⁻_k = A P_{k-1} Aᵀ + Q
-        P_prior = A @ self.P @ A.T + Q
+        P_prior = predict_covariance(self.P, A, Q)
         if not seen:
             self.x, self.P = x_prior, P_prior
             return
-        # S_k = H P⁻_k Hᵀ + R
-        S = H @ P_prior @ H.T + self.R
-        S_inv = np.linalg.inv(S)
-        # K_k = P⁻_k Hᵀ (H P⁻_k Hᵀ + R)⁻¹
-        K = P_prior @ H.T @ S_inv
+        # S_k = H P⁻_k Hᵀ + R,  K_k = P⁻_k Hᵀ S_k⁻¹,  P_k = (I − K_k H) P⁻_k
+        S, S_inv, K, self.P = update(P_prior, H, self.R)
         # y_k = z_k − H x⁻_k
         y = z_mm - H @ x_prior
         # x_k = x⁻_k + K_k (z_k − H x⁻_k)
         self.x = x_prior + K @ y
-        # P_k = (I − K_k H) P⁻_k
-        self.P = (np.eye(9) - K @ H) @ P_prior
         self.y, self.S = y, S
         # NIS_k = y_kᵀ S_k⁻¹ y_k
         self.nis = float(y @ S_inv @ y)
