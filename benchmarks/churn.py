@@ -18,7 +18,13 @@ At the first 4096 names (steady state), every ``--every`` names after that and a
 end, sending pauses until the UI has caught up, and the script prints the service's RSS
 (``VmRSS`` of /proc/PID/status), ``kf_arrays``, ``kf_open_publishers``, the per-stream
 series, frames received, published, shed and rejected as ``invalid`` (table full), and
-the host's load. Target: RSS at the end within 10 % of the steady state's.
+the names per second achieved since the last checkpoint and the host's load. Target:
+RSS at the end within 10 % of the steady state's.
+
+Before the churn, and after it (the table then full of silent streams), one array
+``kf/raw/probe/{before,after}`` runs at 200 fps for ``PROBE_S`` (5 s): frames sent,
+filtered frames heard, shed, and p50/p99 age at the UI (receive − send, one clock): what
+a live array pays for the table beside it.
 
     python benchmarks/churn.py [--names 20000] [--rate 2000] [--every 2000]
 """
