@@ -13,7 +13,8 @@ models; the gate) without and with the array's geometry, on
 Prints median and p99 in µs per frame and the ratio now / before (medians over the
 repeats). Both cores are built from the same settings: the dataclass defaults of each
 (which are the configuration defaults of each commit), the fast model at the current
-default ``fast_q_jerk_mm2_s5``.
+default ``fast_q_jerk_mm2_s5``. A core that takes a ``FilterCache`` gets one for the
+whole run, as a core with a module-global registry of start paths has one.
 
     python benchmarks/core_ab.py e703786         # against the core before issue 14
 """
@@ -57,8 +58,9 @@ def unpack(rev: str, into: Path) -> ModuleType:
     return importlib.import_module("kf_core_before")
 
 
-def tracker(core: ModuleType, scenario: Scenario, with_geometry: bool) -> Any:
-    """The default tracker of ``core`` for ``scenario`` (the arguments it knows)."""
+def tracker(core: ModuleType, scenario: Scenario, with_geometry: bool, cache: Any = None) -> Any:
+    """The default tracker of ``core`` for ``scenario`` (the arguments it knows);
+    ``cache``: the ``FilterCache`` to share, for a core that takes one."""
     noise = importlib.import_module(core.__name__ + ".noise")
     tracking = importlib.import_module(core.__name__ + ".tracker")
     adaptive = importlib.import_module(core.__name__ + ".adaptive")
@@ -73,13 +75,22 @@ def tracker(core: ModuleType, scenario: Scenario, with_geometry: bool) -> Any:
         options["fast_noise"] = noise.WhiteJerkNoise(fast_q)
     if with_geometry:
         options["geometry"] = tracking.GeometrySettings(geometry_mm=scenario.geometry_mm)
+    if "cache" in accepted and cache is not None:
+        options["cache"] = cache
     n = scenario.raw_mm.shape[1]
     return tracking.ArrayTracker(n, noise.PaperNoise(1e-6), R_MM2, (1.0, 1.0, 1.0), **options)
 
 
-def times_us(core: ModuleType, scenario: Scenario, with_geometry: bool) -> list[float]:
+def shared_cache(core: ModuleType) -> Any:
+    """One ``FilterCache`` of ``core`` for a whole run, or None for a core without."""
+    return core.FilterCache() if hasattr(core, "FilterCache") else None
+
+
+def times_us(
+    core: ModuleType, scenario: Scenario, with_geometry: bool, cache: Any = None
+) -> list[float]:
     """Per-frame step times of a fresh tracker over ``scenario`` (after 1 s), µs."""
-    step = tracker(core, scenario, with_geometry).step
+    step = tracker(core, scenario, with_geometry, cache).step
     dt = 1.0 / scenario.rate_hz
     out = []
     for k, z in enumerate(scenario.raw_mm):
@@ -102,6 +113,7 @@ def main() -> None:
     }
     with tempfile.TemporaryDirectory() as tmp:
         before = unpack(args.rev, Path(tmp))
+        caches = {"before": shared_cache(before), "now": shared_cache(core_now)}
         print("| stream | geometry | before median / p99 µs | now median / p99 µs | now / before |")
         print("|---|---|---:|---:|---:|")
         for name, scenario in streams.items():
@@ -109,7 +121,7 @@ def main() -> None:
                 runs: dict[str, list[tuple[float, float]]] = {"before": [], "now": []}
                 for _ in range(args.repeats):
                     for label, core in (("before", before), ("now", core_now)):
-                        us = sorted(times_us(core, scenario, with_geometry))
+                        us = sorted(times_us(core, scenario, with_geometry, caches[label]))
                         runs[label].append((statistics.median(us), us[int(0.99 * len(us))]))
                 b50 = statistics.median(m for m, _ in runs["before"])
                 b99 = statistics.median(p for _, p in runs["before"])

@@ -7,7 +7,8 @@ without a configured array geometry. Each is split into the first 20 s of a stre
 (frames 100–3900: the paper-Q still filter has not frozen its gain yet) and the rest
 (frames 4100–8000). The first 20 s are timed twice: for the first stream of a
 configuration, which builds the covariance path that banks share
-(``kf_service.core.fused``), and for a second stream, which replays it (an array that
+(``kf_service.core.cache``: one ``FilterCache`` per configuration, as the daemon holds
+one per service instance), and for a second stream, which replays it (an array that
 enters the view later, a restart). Prints median and p99 in µs and the ratio to the
 baseline. Then the same work after 20 s, paced as the daemon sees it: one frame every
 5 ms, the process asleep in between (its caches go cold), against back to back.
@@ -27,7 +28,7 @@ from relay import relayed  # benchmarks/, beside this script
 
 from kf_service.assembly import build_tracker
 from kf_service.config import ArrayConfig, ServiceConfig
-from kf_service.core import fused
+from kf_service.core import FilterCache
 from kf_service.pipeline import ArrayPipeline
 from kf_service.wire import RAW_DECODER, RawFiducial, RawFrame, encode
 
@@ -60,7 +61,7 @@ def relay_work(payload: bytes) -> bytes:
     return encode(relayed(RAW_DECODER.decode(payload)))
 
 
-def service_work(with_geometry: bool) -> Callable[[bytes], bytes]:
+def service_work(with_geometry: bool, cache: FilterCache | None = None) -> Callable[[bytes], bytes]:
     centred = FIDUCIALS_MM - FIDUCIALS_MM.mean(axis=0)
     arrays = (
         (ArrayConfig(name="a", fiducials={i + 1: tuple(centred[i].tolist()) for i in range(4)}),)
@@ -69,7 +70,7 @@ def service_work(with_geometry: bool) -> Callable[[bytes], bytes]:
     )
     config = ServiceConfig(arrays=arrays)
     pipeline = ArrayPipeline(
-        "t", "a", config, lambda ids: build_tracker(config, "a", ids),
+        "t", "a", config, lambda ids: build_tracker(config, "a", ids, cache),
         fixed_ids=[1, 2, 3, 4] if with_geometry else None,
     )  # fmt: skip
 
@@ -111,9 +112,9 @@ def main() -> None:
     print("|---|---|---:|---:|---:|")
     print(f"| bare relay (baseline) | all | {base_median:.0f} | {base_p99:.0f} | 1.0× |")
     for label, geometry in (("service, no geometry", False), ("service, with geometry", True)):
-        fused.forget_paths()  # each configuration's first stream builds its own path
-        first = timings_us(service_work(geometry), frames)
-        second = timings_us(service_work(geometry), frames[: COLD.stop])
+        cache = FilterCache()  # each configuration's first stream builds its own path
+        first = timings_us(service_work(geometry, cache), frames)
+        second = timings_us(service_work(geometry, cache), frames[: COLD.stop])
         for part, times, window in (
             ("first 20 s, first stream", first, COLD),
             ("first 20 s, later stream", second, COLD),

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .config import ArrayConfig, FilterConfig, ServiceConfig
-from .core import PaperNoise, ProcessNoise, WhiteJerkNoise
+from .core import FilterCache, PaperNoise, ProcessNoise, WhiteJerkNoise
 from .core.adaptive import SwitchSettings
 from .core.occlusion import LatchSettings
 from .core.tracker import ArrayTracker, GateSettings, GeometrySettings
@@ -44,12 +44,19 @@ def _geometry(
     )
 
 
-def build_tracker(config: ServiceConfig, array: str, fiducial_ids: list[int]) -> ArrayTracker:
+def build_tracker(
+    config: ServiceConfig,
+    array: str,
+    fiducial_ids: list[int],
+    cache: FilterCache | None = None,
+) -> ArrayTracker:
     """The tracker for ``array`` whose fiducials, in row order, are ``fiducial_ids``.
 
     Geometry comes from the ``arrays`` entry named ``array``; an array without one, or
     whose stream carries a fiducial id the entry does not list, is tracked fiducial by
-    fiducial (no pose, no occlusion tests).
+    fiducial (no pose, no occlusion tests). ``cache``: the start paths the trackers of
+    one service instance share (hand the same one to every call); None gives the
+    tracker its own, which computes what a shared one would replay.
     """
     f = config.filter
     moving = switch = fast = None
@@ -94,4 +101,5 @@ def build_tracker(config: ServiceConfig, array: str, fiducial_ids: list[int]) ->
         fast_noise=fast,
         gate=gate,
         geometry=geometry,
+        cache=cache,
     )

@@ -4,11 +4,13 @@ No Zenoh, no clock, no logging, no configuration library: time and parameters co
 in as arguments, so everything here is tested frame by frame without I/O.
 """
 
+from .cache import FilterCache
 from .kalman import FilterBank, StepResult
 from .noise import PaperNoise, ProcessNoise, WhiteJerkNoise, transition_block
 
 __all__ = [
     "FilterBank",
+    "FilterCache",
     "PaperNoise",
     "ProcessNoise",
     "StepResult",

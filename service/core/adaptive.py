@@ -41,23 +41,16 @@ from typing import NamedTuple, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from .cache import FilterCache
 from .consistency import Whiteness, trimmed_mean_nis
 from .kalman import FilterBank, Proposal, StepResult
 from .noise import ProcessNoise
-from .prediction import Prior, predict
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.intp]
 
-__all__ = [
-    "MotionAdaptiveFilter",
-    "Prior",
-    "Proposals",
-    "SwitchSettings",
-    "predict",
-    "trimmed_mean_nis",
-]
+__all__ = ["MotionAdaptiveFilter", "Proposals", "SwitchSettings"]
 
 
 @dataclass(frozen=True)
@@ -144,6 +137,7 @@ class MotionAdaptiveFilter:
             restarted on a moving array may be moving at metres per second, so a narrow
             ``P0`` would make it trust ``v = 0`` and lag.
         fast_noise: the fast model, run while the array moves; None for none.
+        cache: start paths the banks share with others; None for their own.
     """
 
     def __init__(
@@ -156,12 +150,16 @@ class MotionAdaptiveFilter:
         settings: SwitchSettings,
         moving_p0_diag: tuple[float, float, float] = (1.0, 1e4, 1e6),
         fast_noise: ProcessNoise | None = None,
+        cache: FilterCache | None = None,
     ) -> None:
         self.n = n
-        self.still = FilterBank(n, still_noise, r_mm2, p0_diag)
-        self.moving_bank = FilterBank(n, moving_noise, r_mm2, moving_p0_diag)
+        cache = cache if cache is not None else FilterCache()
+        self.still = FilterBank(n, still_noise, r_mm2, p0_diag, cache)
+        self.moving_bank = FilterBank(n, moving_noise, r_mm2, moving_p0_diag, cache)
         self.fast_bank = (
-            FilterBank(n, fast_noise, r_mm2, moving_p0_diag) if fast_noise is not None else None
+            FilterBank(n, fast_noise, r_mm2, moving_p0_diag, cache)
+            if fast_noise is not None
+            else None
         )
         self.settings = settings
         #: The array is not still: the output is the moving or the fast bank.
@@ -211,7 +209,7 @@ class MotionAdaptiveFilter:
         for bank in (self.moving_bank, self.fast_bank):
             if bank is None:
                 continue
-            live = bank.group[rows] >= 0
+            live = bank.initialised[rows]
             if live.any():
                 bank.set_motion(rows[live], velocity_mm_s[live], accel_mm_s2[live])
 

@@ -18,6 +18,7 @@ Shapes: ``k`` states, ``m`` measured; the per-axis functions take any stack ``(.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -87,3 +88,14 @@ def update_per_axis(p_prior: FloatArray, r_mm2: FloatArray) -> AxisGain:
     # is not optimal; this one is).
     p = p_prior - k[..., :, None] * p_prior[..., None, 0, :]
     return AxisGain(s, k, p)
+
+
+def _row_dot_einsum(a: FloatArray, b: FloatArray) -> FloatArray:
+    out: FloatArray = np.einsum("ij,ij->i", a, b)
+    return out
+
+
+#: ``NIS = yᵀ S⁻¹ y`` per fiducial, from ``y`` and ``S⁻¹ y`` (N, 3) each (``S`` diagonal
+#: across axes): a row-wise dot product. numpy >= 2 does it in one ufunc call (about half
+#: the cost of ``(a * b).sum(1)`` at small N); einsum on older numpy.
+nis_of: Callable[[FloatArray, FloatArray], FloatArray] = getattr(np, "vecdot", _row_dot_einsum)

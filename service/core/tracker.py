@@ -41,10 +41,10 @@ from .array_judge import (
     GeometrySettings,
     PoseEstimate,
 )
+from .cache import FilterCache
 from .kalman import FilterBank, StepResult
 from .noise import ProcessNoise
 from .occlusion import gate_rows
-from .prediction import predict
 from .reacquire import FrameGate, Vouch, review, rigid_seeds
 from .status import COASTING, INIT, LOST, REJECTED, TRACKING, FiducialStatus
 
@@ -126,6 +126,8 @@ class ArrayTracker:
         fast_noise: the fast model (with ``moving_noise``), None for none.
         gate: the spike gate, or None for none (the paper).
         geometry: the array's geometry and occlusion settings, or None (no pose).
+        cache: start paths shared with the other trackers of the same owner (one per
+            service instance); None for the tracker's own.
     """
 
     def __init__(
@@ -141,9 +143,11 @@ class ArrayTracker:
         fast_noise: ProcessNoise | None = None,
         gate: GateSettings | None = None,
         geometry: GeometrySettings | None = None,
+        cache: FilterCache | None = None,
     ) -> None:
         self.n = n
         self.r_mm2 = np.asarray(r_mm2, dtype=np.float64)
+        cache = cache if cache is not None else FilterCache()
         self.adaptive: MotionAdaptiveFilter | None = None
         if moving_noise is not None:
             self.adaptive = MotionAdaptiveFilter(
@@ -155,10 +159,11 @@ class ArrayTracker:
                 switch or SwitchSettings(),
                 moving_p0_diag,
                 fast_noise,
+                cache,
             )
             self.bank = self.adaptive.still
         else:
-            self.bank = FilterBank(n, noise, r_mm2, p0_diag)
+            self.bank = FilterBank(n, noise, r_mm2, p0_diag, cache)
         self.gate = gate
         # Per-fiducial counters as plain lists: at N = 4, list arithmetic costs less than
         # the numpy calls it replaces, and they are read back one row at a time.
@@ -228,7 +233,7 @@ class ArrayTracker:
             returning = [hit and gap for hit, gap in zip(seen, coasted, strict=True)]
             if self.gate is not None:
                 gate = self.gate
-                prior = predict(self._output_bank(), dt_s)
+                prior = self._output_bank().predict(dt_s)
                 y = z_mm - prior.position_mm
                 nis_pred: list[float] = (y * y / prior.var_mm2).sum(axis=1).tolist()
                 # Every prediction within the gate (a NaN fails too): nothing to reject.

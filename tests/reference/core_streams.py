@@ -17,8 +17,9 @@ misses, resets, whole-frame gaps and new intervals), for both noise models.
 
 Each stream is digested in chunks of ``CHUNK`` frames (SHA-256 of the bytes of every
 value: floats as IEEE doubles, NaN canonicalised since its sign is no output). Every
-stream gets its own start-path cache, so that no stream's output depends on which ran
-before it in the process.
+stream gets its own start-path cache (a ``FilterCache``, which every tracker the stream
+builds shares; before issue 13 the module-global registry, emptied before each
+stream), so that no stream's output depends on which ran before it in the process.
 
     python -m tests.reference.core_streams          # rewrites core_digests.json
 
@@ -46,7 +47,7 @@ from kf_clients.sim.scenarios import generator
 from kf_clients.sim.scenarios.base import Scenario
 from kf_service.assembly import build_tracker
 from kf_service.config import ArrayConfig, FilterConfig, ServiceConfig
-from kf_service.core import FilterBank, fused
+from kf_service.core import FilterBank, FilterCache
 from kf_service.core.adaptive import SwitchSettings
 from kf_service.core.noise import PaperNoise, WhiteJerkNoise
 from kf_service.core.tracker import ArrayTracker, GateSettings, GeometrySettings, TrackResult
@@ -169,15 +170,21 @@ def scenario_of(stream: Stream) -> Scenario:
     return generator(stream.scenario)(seed=stream.seed, **dict(stream.options))
 
 
-def core_tracker(stream: Stream, scenario: Scenario) -> ArrayTracker:
+def core_tracker(stream: Stream, scenario: Scenario, cache: FilterCache) -> ArrayTracker:
     """The tracker of ``stream`` from the core's own settings and their defaults."""
     n = scenario.raw_mm.shape[1]
     geometry = GeometrySettings(geometry_mm=scenario.geometry_mm) if stream.geometry else None
     if stream.model == "paper":
-        return ArrayTracker(n, PaperNoise(1e-6), R_MM2, P0_DIAG, geometry=geometry)
+        return ArrayTracker(n, PaperNoise(1e-6), R_MM2, P0_DIAG, geometry=geometry, cache=cache)
     if stream.model == "white_jerk":
         return ArrayTracker(
-            n, WhiteJerkNoise(1e4), R_MM2, P0_DIAG, gate=GateSettings(), geometry=geometry
+            n,
+            WhiteJerkNoise(1e4),
+            R_MM2,
+            P0_DIAG,
+            gate=GateSettings(),
+            geometry=geometry,
+            cache=cache,
         )
     return ArrayTracker(
         n,
@@ -189,6 +196,7 @@ def core_tracker(stream: Stream, scenario: Scenario) -> ArrayTracker:
         fast_noise=WhiteJerkNoise(1e8),
         gate=GateSettings(),
         geometry=geometry,
+        cache=cache,
     )
 
 
@@ -216,7 +224,7 @@ def digest_result(digest: Digest, result: TrackResult) -> None:
 
 
 def run_tracker(stream: Stream, scenario: Scenario) -> list[str]:
-    tracker = core_tracker(stream, scenario)
+    tracker = core_tracker(stream, scenario, FilterCache())
     dt_s = 1.0 / scenario.rate_hz
     digest = Digest()
     for k, z in enumerate(scenario.raw_mm):
@@ -273,11 +281,12 @@ def digest_outcome(digest: Digest, outcome: FrameOutcome) -> None:
 def run_pipeline(stream: Stream, scenario: Scenario) -> list[str]:
     config = service_config(stream, scenario)
     ids = scenario.fiducial_ids.tolist()
+    cache = FilterCache()  # every tracker the stream builds shares it
     pipeline = ArrayPipeline(
         "t",
         "a",
         config,
-        lambda rows: build_tracker(config, "a", rows),
+        lambda rows: build_tracker(config, "a", rows, cache),
         fixed_ids=ids if stream.geometry else None,
     )
     times = frame_times_ns(stream, scenario)
@@ -297,7 +306,7 @@ def run_bank(stream: Stream, n: int = 5, n_frames: int = 3000) -> list[str]:
     whole-frame gaps, intervals that change (a dropped frame, another rate)."""
     rng = np.random.default_rng(100 + stream.seed)
     noise = PaperNoise(1e-6) if stream.model == "paper" else WhiteJerkNoise(1e4)
-    bank = FilterBank(n, noise, R_MM2, P0_DIAG)
+    bank = FilterBank(n, noise, R_MM2, P0_DIAG, FilterCache())
     start = rng.integers(0, 40, size=n)
     truth = rng.normal(size=(n, 3)) * 50.0
     digest = Digest()
@@ -322,13 +331,11 @@ def run_bank(stream: Stream, n: int = 5, n_frames: int = 3000) -> list[str]:
 def run(stream: Stream, scenarios: dict[tuple[str, int], Scenario]) -> list[str]:
     """The chunk digests of ``stream`` (``scenarios`` caches the generated streams)."""
     if stream.path == "bank":
-        fused.forget_paths()
         return run_bank(stream)
     key = (stream.label, stream.seed)
     scenario = scenarios.get(key)
     if scenario is None:
         scenario = scenarios[key] = scenario_of(stream)
-    fused.forget_paths()  # a start-path cache of its own
     if stream.path == "tracker":
         return run_tracker(stream, scenario)
     return run_pipeline(stream, scenario)

@@ -8,7 +8,8 @@ import pytest
 from kf_clients.sim.scenarios import drift, fast, motion, paper, static
 from kf_clients.sim.scenarios.base import Scenario
 from kf_service.core import FilterBank, PaperNoise, WhiteJerkNoise
-from kf_service.core.adaptive import MotionAdaptiveFilter, SwitchSettings, predict, trimmed_mean_nis
+from kf_service.core.adaptive import MotionAdaptiveFilter, SwitchSettings
+from kf_service.core.consistency import trimmed_mean_nis
 
 R = (0.0225, 0.0225, 0.0441)
 
@@ -23,18 +24,6 @@ def test_trimmed_mean_drops_the_largest() -> None:
     assert trimmed_mean_nis(np.array([1.0, 2.0, 3.0, 100.0])) == pytest.approx(2.0)
     assert trimmed_mean_nis(np.array([1.0, np.nan])) == pytest.approx(1.0)
     assert np.isnan(trimmed_mean_nis(np.array([np.nan, np.nan])))
-
-
-def test_predict_matches_the_next_step_innovation() -> None:
-    rng = np.random.default_rng(0)
-    bank = FilterBank(3, WhiteJerkNoise(1e4), R)
-    for _ in range(10):
-        bank.step(rng.normal(size=(3, 3)), 0.005)
-    z = rng.normal(size=(3, 3))
-    prior = predict(bank, 0.005)
-    result = bank.step(z, 0.005)
-    np.testing.assert_allclose(z - prior.position_mm, result.innovation_mm, atol=1e-12)
-    np.testing.assert_allclose(prior.var_mm2, result.innovation_var_mm2, rtol=1e-12)
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from kf_service.core import FilterBank, PaperNoise, WhiteJerkNoise
-from kf_service.core.fused import Blocks, FusedStep, start_path
+from kf_service.core import FilterBank, FilterCache, PaperNoise, WhiteJerkNoise
+from kf_service.core.fused import Blocks, FusedStep
 from kf_service.core.textbook import TextbookFilter, transition_9
 
 FloatArray = NDArray[np.float64]
@@ -42,14 +42,15 @@ def test_fused_step_is_one_textbook_step() -> None:
 
 
 def test_a_second_bank_replays_the_start_path_and_is_still_the_textbook_filter() -> None:
-    # A q no other test uses, so that the path starts empty here.
     noise = PaperNoise(3.7e-6)
-    first = FilterBank(4, noise, R_MM2)
+    cache = FilterCache()
+    first = FilterBank(4, noise, R_MM2, cache=cache)
     for z in still_frames(1, 4, 600):
         first.step(z, DT_S)
-    path = first._sources[0].path
+    path = first.groups.sources[0].path
     assert path is not None and len(path) == 599  # every step after the start
-    second = FilterBank(3, noise, R_MM2)
+    assert cache.paths.kept == 599
+    second = FilterBank(3, noise, R_MM2, cache=cache)
     textbook = [TextbookFilter(noise, R_MM2, (1.0, 1.0, 1.0)) for _ in range(3)]
     worst = 0.0
     for z in still_frames(2, 3, 400):
@@ -58,60 +59,65 @@ def test_a_second_bank_replays_the_start_path_and_is_still_the_textbook_filter()
             filt.step(z[i], DT_S)
             worst = max(worst, float(np.abs(result.position_mm[i] - filt.position_mm).max()))
             np.testing.assert_allclose(result.std_mm[i], filt.std_mm, rtol=1e-12)
-    assert second._sources[0].path is path and len(path) == 599  # replayed only
+    assert second.groups.sources[0].path is path and len(path) == 599  # replayed only
     assert worst < 1e-9
 
 
 def groups_of(bank: FilterBank) -> list[list[int]]:
-    return [np.flatnonzero(bank.group == g).tolist() for g in range(bank.pg.shape[0])]
+    groups = bank.groups
+    return [np.flatnonzero(groups.group == g).tolist() for g in range(groups.pg.shape[0])]
 
 
 def test_groups_keep_their_paths_through_a_miss_and_a_restart_joins_the_start_path() -> None:
     noise = PaperNoise(4.1e-6)
-    bank = FilterBank(3, noise, R_MM2)
-    path = start_path(noise, bank.r_mm2, bank.p0.diagonal(), DT_S, Blocks.over(DT_S, noise))
+    cache = FilterCache()
+    bank = FilterBank(3, noise, R_MM2, cache=cache)
+    blocks = Blocks.over(DT_S, noise)
+    path = cache.paths.path(noise, bank.r_mm2, bank.p0.diagonal(), DT_S, blocks)
     z = still_frames(3, 3, 300)
     for frame in z[:100]:
         bank.step(frame, DT_S)
-    assert bank._sources[0].path is path and bank._sources[0].step == 99
+    assert bank.groups.sources[0].path is path and bank.groups.sources[0].step == 99
     missing = z[100].copy()
     missing[1] = np.nan
     bank.step(missing, DT_S)
     # The seen fiducials go on along the path; the one that coasted leaves it.
     assert groups_of(bank) == [[0, 2], [1]]
-    assert bank._sources[0].path is path and bank._sources[0].step == 100
-    assert bank._sources[1].path is None
+    assert bank.groups.sources[0].path is path and bank.groups.sources[0].step == 100
+    assert bank.groups.sources[1].path is None
     # One filter restarts: alone, it follows the same start path from its beginning.
     bank.reset(np.array([False, True, False]))
     bank.step(z[101], DT_S)  # row 1 starts
     bank.step(z[102], DT_S)
     assert groups_of(bank) == [[0, 2], [1]]
-    assert bank._sources[1].path is path and bank._sources[1].step == 1
-    assert bank._sources[0].step == 102
+    assert bank.groups.sources[1].path is path and bank.groups.sources[1].step == 1
+    assert bank.groups.sources[0].step == 102
 
 
 def test_regular_streams_share_a_path_only_at_their_own_interval() -> None:
     # A regular tracker 20 µs slower per frame is another filter: sharing a path would
     # approximate it, so it gets its own.
     noise = PaperNoise(5.3e-6)
-    banks = [FilterBank(2, noise, R_MM2) for _ in range(3)]
+    cache = FilterCache()
+    banks = [FilterBank(2, noise, R_MM2, cache=cache) for _ in range(3)]
     for bank, dt in zip(banks, (DT_S, DT_S, DT_S + 20e-6), strict=True):
         for z in still_frames(4, 2, 20):
             bank.step(z, dt)
-    paths = [bank._sources[0].path for bank in banks]
+    paths = [bank.groups.sources[0].path for bank in banks]
     assert paths[0] is paths[1] and paths[2] is not paths[0]
     assert [bank.covariance_interval_s for bank in banks] == [DT_S, DT_S, DT_S + 20e-6]
 
 
 def test_a_jittered_start_joins_a_nearby_path_and_still_moves_by_its_own_intervals() -> None:
     noise = PaperNoise(5.9e-6)
-    first = FilterBank(2, noise, R_MM2)
+    cache = FilterCache()
+    first = FilterBank(2, noise, R_MM2, cache=cache)
     for z in still_frames(4, 2, 50):
         first.step(z, DT_S)
     # A second array whose timestamps jitter (intervals of whole nanoseconds, ±2 %).
     rng = np.random.default_rng(6)
     dts = np.round(DT_S * (1.0 + rng.uniform(-0.02, 0.02, 300)), 9)
-    second = FilterBank(2, noise, R_MM2)
+    second = FilterBank(2, noise, R_MM2, cache=cache)
     reference = [TextbookFilter(noise, R_MM2, (1.0, 1.0, 1.0)) for _ in range(2)]
     worst = 0.0
     for k, z in enumerate(still_frames(5, 2, 300)):
@@ -123,7 +129,7 @@ def test_a_jittered_start_joins_a_nearby_path_and_still_moves_by_its_own_interva
                 filt.x = transition_9(float(dts[k]) - DT_S) @ filt.x
             filt.step(z[i], DT_S)
             worst = max(worst, float(np.abs(result.position_mm[i] - filt.position_mm).max()))
-    assert second._sources[0].path is first._sources[0].path
+    assert second.groups.sources[0].path is first.groups.sources[0].path
     assert second.covariance_interval_s == DT_S
     assert worst < 1e-9
 
@@ -138,10 +144,10 @@ def test_a_restarted_bank_replays_its_own_path_under_jitter() -> None:
     z = still_frames(7, 2, 400)
     for k in range(200):
         bank.step(z[k], float(dts[k]))
-    path = bank._sources[0].path
+    path = bank.groups.sources[0].path
     assert path is not None
     built = len(path)
     bank.reset(np.ones(2, dtype=bool))
     for k in range(200, 350):
         bank.step(z[k], float(dts[k]))
-    assert bank._sources[0].path is path and len(path) == built
+    assert bank.groups.sources[0].path is path and len(path) == built

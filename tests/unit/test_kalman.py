@@ -9,13 +9,14 @@ were taken, so a change that silently bypasses one cannot pass on the others.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
 
-from kf_service.core import FilterBank, PaperNoise, ProcessNoise, WhiteJerkNoise, fused
+from kf_service.core import FilterBank, PaperNoise, ProcessNoise, WhiteJerkNoise, kalman
 from kf_service.core.kalman import DT_JITTER_RTOL, Proposal
 from kf_service.core.noise import transition_block
 from kf_service.core.textbook import H, TextbookFilter, process_noise_9, transition_9
@@ -78,49 +79,51 @@ def random_session(
 def covariance_9(bank: FilterBank, i: int) -> FloatArray:
     """Row ``i``'s covariance as the paper's 9×9 matrix (block-diagonal per axis)."""
     p = np.zeros((9, 9))
-    for axis, block in enumerate(bank.pg[bank.group[i]]):
+    groups = bank.groups
+    for axis, block in enumerate(groups.pg[groups.group[i]]):
         p[3 * axis : 3 * axis + 3, 3 * axis : 3 * axis + 3] = block
     return p
 
 
 class PathCounter:
     """Counts the bank's frozen-gain steps, per-group steps and group merges by
-    wrapping its private methods."""
+    wrapping its steps (``monkeypatch`` wraps the per-group step of ``kalman``)."""
 
-    def __init__(self, bank: FilterBank) -> None:
+    def __init__(self, bank: FilterBank, monkeypatch: pytest.MonkeyPatch) -> None:
         self.steady_steps = 0
         self.group_steps = 0
         self.left_steady = 0
         self.merges = 0
         self.max_groups = 0
-        step, take, merge = bank.step, bank.take, bank._merge_groups
-        by_groups = bank._step_by_groups
+        groups = bank.groups
+        step, take, merge = bank.step, bank.take, groups.merge
+        by_groups = kalman.group_products
 
         def counted_step(z: FloatArray, dt_s: float) -> object:
-            was_steady = bank._steady is not None
+            was_steady = groups.steady is not None
             result = step(z, dt_s)
-            self.left_steady += was_steady and bank._steady is None
+            self.left_steady += was_steady and groups.steady is None
             return result
 
         def counted_take(proposal: Proposal) -> object:
             self.steady_steps += proposal.frozen
             return take(proposal)
 
-        def counted_by_groups(z: FloatArray) -> object:
-            result = by_groups(z)
-            self.group_steps += result is not None
-            return result
+        def counted_by_groups(*args: Any) -> Any:
+            stepped = by_groups(*args)
+            self.group_steps += stepped is not None
+            return stepped
 
         def counted_merge() -> None:
-            before = bank.pg.shape[0]
+            before = groups.pg.shape[0]
             self.max_groups = max(self.max_groups, before)
             merge()
-            self.merges += bank.pg.shape[0] < before
+            self.merges += groups.pg.shape[0] < before
 
         bank.step = counted_step  # type: ignore[method-assign,assignment]
         bank.take = counted_take  # type: ignore[method-assign,assignment]
-        bank._merge_groups = counted_merge  # type: ignore[method-assign]
-        bank._step_by_groups = counted_by_groups  # type: ignore[method-assign,assignment]
+        groups.merge = counted_merge  # type: ignore[method-assign]
+        monkeypatch.setattr(kalman, "group_products", counted_by_groups)
 
 
 def relative_error(a: FloatArray, b: FloatArray, floor: float = 1.0) -> float:
@@ -156,11 +159,13 @@ def session_for(model: str, seed: int, n: int = 5) -> tuple[ProcessNoise, Sessio
 
 @pytest.mark.parametrize("seed", SEEDS, ids=lambda s: f"seed{s}")
 @pytest.mark.parametrize("model", sorted(NOISES))
-def test_bank_matches_textbook_filter(model: str, seed: int) -> None:
+def test_bank_matches_textbook_filter(
+    model: str, seed: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
     noise, session = session_for(model, seed)
     n = session.z_mm.shape[1]
     bank = FilterBank(n, noise, R_MM2, P0_DIAG)
-    paths = PathCounter(bank)
+    paths = PathCounter(bank, monkeypatch)
     textbook = [TextbookFilter(noise, R_MM2, P0_DIAG) for _ in range(n)]
     worst = dict.fromkeys(["x", "P", "position", "std", "nis", "innovation", "S"], 0.0)
 
@@ -202,7 +207,7 @@ def test_bank_matches_textbook_filter(model: str, seed: int) -> None:
     assert paths.group_steps >= 50  # one product per group: misses, coasting, restarts
     assert paths.left_steady >= (3 if model == "white_jerk" else 1)
     if model == "white_jerk":
-        assert bank._steady is not None, "the gain should have refrozen after each event"
+        assert bank.groups.steady is not None, "the gain should have refrozen after each event"
 
 
 # -- a jittering frame interval -------------------------------------------------------
@@ -245,15 +250,16 @@ def jittered_session(seed: int, n: int, n_frames: int, jitter: float) -> tuple[S
 
 
 @pytest.mark.parametrize("model", sorted(NOISES))
-def test_jittering_interval_moves_the_state_exactly_and_keeps_the_gain(model: str) -> None:
+def test_jittering_interval_moves_the_state_exactly_and_keeps_the_gain(
+    model: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     noise = NOISES[model][0]
-    # As in a fresh process: no start path of a nearby interval for the bank to join
-    # (``test_fused`` covers joining one), so its reference is its own first interval.
-    fused.forget_paths()
+    # A bank of its own start paths: none of a nearby interval to join (``test_fused``
+    # covers joining one), so its reference is its own first interval.
     session, _ = jittered_session(seed=4, n=3, n_frames=6000, jitter=0.04)
     n = session.z_mm.shape[1]
     bank = FilterBank(n, noise, R_MM2, P0_DIAG)
-    paths = PathCounter(bank)
+    paths = PathCounter(bank, monkeypatch)
     reference = [SplitIntervalFilter(noise, R_MM2, P0_DIAG) for _ in range(n)]
     worst = {"x": 0.0, "P": 0.0}
     for z, dt in zip(session.z_mm, session.dt_s, strict=True):
@@ -325,7 +331,7 @@ class FilterpyFiducial:
 
 @pytest.mark.parametrize("seed", SEEDS[:2], ids=lambda s: f"seed{s}")
 @pytest.mark.parametrize("model", sorted(NOISES))
-def test_bank_matches_filterpy(model: str, seed: int) -> None:
+def test_bank_matches_filterpy(model: str, seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
     """filterpy 2.0's ``update`` uses the Joseph form ``(I−KH)P⁻(I−KH)ᵀ + KRKᵀ``.
 
     With the optimal gain it equals the paper's ``(I−KH)P⁻`` in exact arithmetic; in
@@ -334,7 +340,7 @@ def test_bank_matches_filterpy(model: str, seed: int) -> None:
     noise, session = session_for(model, seed)
     n = session.z_mm.shape[1]
     bank = FilterBank(n, noise, R_MM2, P0_DIAG)
-    paths = PathCounter(bank)
+    paths = PathCounter(bank, monkeypatch)
     reference = [FilterpyFiducial(noise) for _ in range(n)]
     worst_x = worst_p = worst_nis = 0.0
     for k, (z, dt) in enumerate(zip(session.z_mm, session.dt_s, strict=True)):
@@ -429,7 +435,7 @@ def test_unseen_row_predicts_only() -> None:
     assert result.updated.tolist() == [True, False]
     assert np.isnan(result.nis[1]) and np.isnan(result.innovation_mm[1]).all()
     assert np.isfinite(result.nis[0])
-    assert bank.pg.shape[0] == 2  # the two rows' histories now differ
+    assert bank.groups.pg.shape[0] == 2  # the two rows' histories now differ
 
 
 def test_infinite_coordinate_counts_as_not_seen() -> None:
@@ -478,7 +484,7 @@ def converged_bank(n: int = 3) -> tuple[FilterBank, np.random.Generator]:
     rng = np.random.default_rng(11)
     for _ in range(400):
         bank.step(rng.normal(size=(n, 3)), 0.005)
-    assert bank._steady is not None
+    assert bank.groups.steady is not None
     return bank, rng
 
 
@@ -534,7 +540,7 @@ def test_fiducial_missing_for_a_while_coasts_exactly_and_merges_back() -> None:
         if 10 <= k < 60:
             z[2] = np.nan
         result = bank.step(z, 0.005)
-        groups.append(bank.pg.shape[0])
+        groups.append(bank.groups.pg.shape[0])
         for i, tb in enumerate(textbook):
             tb.step(z[i], 0.005)
             assert tb.x is not None and tb.P is not None
@@ -542,7 +548,7 @@ def test_fiducial_missing_for_a_while_coasts_exactly_and_merges_back() -> None:
             assert relative_error(covariance_9(bank, i), tb.P, 0.0) <= TOLERANCE
             assert result.updated[i] == np.isfinite(tb.nis)
     assert set(groups[10:60]) == {2}
-    assert groups[-1] == 1 and bank._steady is not None
+    assert groups[-1] == 1 and bank.groups.steady is not None
 
 
 @pytest.mark.parametrize("frames", [5, 400])  # before and after the gain froze
@@ -569,9 +575,29 @@ def test_a_proposal_changes_nothing_until_it_is_taken(frames: int) -> None:
         reference = kept.step(z[k], float(dts[k]))
         np.testing.assert_array_equal(result.position_mm, reference.position_mm)
         np.testing.assert_array_equal(result.nis, reference.nis)
-        np.testing.assert_array_equal(asked.pg, kept.pg)
+        np.testing.assert_array_equal(asked.groups.pg, kept.groups.pg)
     assert proposals == 20
-    assert (asked._steady is not None) == (frames > 100)
+    assert (asked.groups.steady is not None) == (frames > 100)
+
+
+@pytest.mark.parametrize("dt_s", [0.005, 0.0051, 0.010], ids=["reference", "jitter", "new"])
+def test_predict_is_the_next_steps_innovation(dt_s: float) -> None:
+    # On the reference interval, on jitter of it (the state moves by the frame, the
+    # covariance by the reference) and on a new interval, with one fiducial coasting.
+    rng = np.random.default_rng(0)
+    bank = FilterBank(3, WhiteJerkNoise(1e4), R_MM2)
+    for k in range(10):
+        z = rng.normal(size=(3, 3))
+        if k == 9:
+            z[2] = np.nan
+        bank.step(z, 0.005)
+    z = rng.normal(size=(3, 3))
+    x_before = bank.x.copy()
+    prior = bank.predict(dt_s)
+    np.testing.assert_array_equal(bank.x, x_before)
+    result = bank.step(z, dt_s)
+    np.testing.assert_allclose(z - prior.position_mm, result.innovation_mm, atol=1e-12)
+    np.testing.assert_allclose(prior.var_mm2, result.innovation_var_mm2, rtol=1e-12)
 
 
 def test_no_proposal_for_an_unseen_fiducial_or_a_new_interval() -> None:
