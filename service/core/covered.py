@@ -44,10 +44,6 @@ HISTORY_FRAMES = 80
 #: Frames on each side of the change point, at least: a mean of fewer is too noisy.
 MIN_SEGMENT_FRAMES = 5
 
-#: Frames a residual waits before it enters the drift regression: the clearing window's
-#: length (``GeometrySettings.clear_window``), whose frames must not fit their own test.
-DRIFT_LAG_FRAMES = 20
-
 #: Prior standard deviation of the drift, mm/s: a ridge that keeps a short cover's
 #: noisy slope near zero (a still array) while a long one measures a slow turn.
 DRIFT_PRIOR_MM_S = 0.2
@@ -86,14 +82,17 @@ class DriftFit:
     ``r`` (mm) is its measurement against the anchor carried by the common displacement,
     ``τ`` (s) the time since the reference; the step ``b`` is constant, so the slope ``d``
     (mm/s) is how the fiducial drifts against the others' mean. Each residual waits
-    ``DRIFT_LAG_FRAMES`` before it joins the fit, so that the clearing window never tests
-    against a drift fitted to its own frames. Plain floats: three axes, a few sums.
+    ``lag_frames`` before it joins the fit, so that the clearing window never tests against
+    a drift fitted to its own frames. Plain floats: three axes, a few sums.
 
     Args:
         r_mm2: measurement variance per axis, (3,) mm² (scales the ridge).
+        lag_frames: frames a residual waits: the clearing window's length
+            (``GeometrySettings.clear_window``).
     """
 
-    def __init__(self, r_mm2: FloatArray) -> None:
+    def __init__(self, r_mm2: FloatArray, lag_frames: int) -> None:
+        self._lag_frames = lag_frames
         self._ridge = [float(v) / DRIFT_PRIOR_MM_S**2 for v in r_mm2]
         self._n = self._st = self._stt = 0.0
         self._sr = [0.0, 0.0, 0.0]
@@ -103,7 +102,7 @@ class DriftFit:
     def add(self, tau_s: float, residual_mm: list[float]) -> None:
         """Queue one residual (3 floats, mm) at ``tau_s``; the oldest beyond the lag joins."""
         self._pending.append((tau_s, residual_mm))
-        if len(self._pending) > DRIFT_LAG_FRAMES:
+        if len(self._pending) > self._lag_frames:
             t, r = self._pending.popleft()
             self._n += 1.0
             self._st += t
@@ -128,12 +127,17 @@ class StillAnchor:
     Args:
         n: fiducials (rows).
         r_mm2: measurement variance per axis, (3,) mm².
+        lag_frames: frames a covered residual waits before its drift regression
+            takes it (``DriftFit``).
         history: frames of history kept.
     """
 
-    def __init__(self, n: int, r_mm2: FloatArray, history: int = HISTORY_FRAMES) -> None:
+    def __init__(
+        self, n: int, r_mm2: FloatArray, lag_frames: int, history: int = HISTORY_FRAMES
+    ) -> None:
         self.n = n
         self.history = history
+        self._lag_frames = lag_frames
         self._r = np.asarray(r_mm2, dtype=np.float64)
         # Per frame: measurement, filtered position, its 1-σ and the filtered velocity,
         # each (N, 3); and the frame's time, s (the sum of the frame intervals).
@@ -219,7 +223,7 @@ class StillAnchor:
             post - position,
             self._r / (n - onset) + var_position,
             float(times[ref]),
-            DriftFit(self._r),
+            DriftFit(self._r, self._lag_frames),
         )
         # The covered frames already seen start the drift regression.
         for k, carried_k in zip(
@@ -253,7 +257,7 @@ class StillAnchor:
         measurements show as a trend of their residual (the step is constant). That
         trend is a ridge regression over the residuals of the covered frames; the
         measurement ``z_row_mm`` (3,) mm, when given and finite, joins it
-        ``DRIFT_LAG_FRAMES`` later.
+        ``lag_frames`` later.
         """
         anchor = self.anchors.get(row)
         if anchor is None:

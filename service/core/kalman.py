@@ -1,33 +1,21 @@
 """A bank of per-fiducial constant-acceleration Kalman filters (the paper's model).
 
-Shapes and units, everywhere in this module:
-
-* ``N`` fiducials, 3 axes (x, y, z), state ``[p, v, a]`` per axis in mm, mm/s, mm/s².
-* ``x`` has shape (N, 3, 3): fiducial × axis × state.
-
-Why it is fast, and still exactly the paper's filter (``docs/method.md`` at length):
-
-1. With ``R`` diagonal, ``Q`` block-diagonal and ``P0`` diagonal, the 9×9 filter is
-   three 3-state filters per fiducial, each with a scalar measurement
-   (``equations.update_per_axis``).
-2. ``P`` does not depend on the measured values: filters with the same history share
-   one covariance (``groups.CovarianceGroups``).
-3. While every filter shares one covariance and every fiducial is seen, a whole step is
-   one matrix product (``steps.product`` with a ``fused.FusedStep``): frozen once the
-   covariance has converged, replayed from the start path banks of one configuration
-   share (``cache.StartPath``), or built.
-4. A tracker's timestamps jitter. An interval within ``DT_JITTER_RTOL`` of the one the
-   covariance was last propagated with (the reference) is the same camera interval,
-   timed a little differently: the state moves with the exact ``A(dt)`` and the
-   covariance and gain keep the reference interval. Without this, ``P`` would change
-   on every frame and never converge. Only the gain is approximated (by a relative
-   amount of the order of the jitter, which costs a second-order amount of precision).
+``N`` fiducials, 3 axes (x, y, z), state ``[p, v, a]`` per axis in mm, mm/s, mm/s²;
+``x`` has shape (N, 3, 3): fiducial × axis × state. Exactly the paper's filter, and
+fast (``docs/method.md``, "Why the fast bank is exactly this filter"): the 9×9 filter
+is three 3-state filters with a scalar measurement each (``equations.py``); filters
+with the same history share one covariance (``groups.py``); while every filter shares
+one and every fiducial is seen, a step is one matrix product (``steps.product``),
+frozen once the covariance has converged, or replayed from the start path that banks
+of one configuration share (``cache.py``). An interval within ``DT_JITTER_RTOL`` of
+the reference (the one the covariance was last propagated with) is the same camera
+interval timed a little differently: the state moves by the exact ``A(dt)``, the
+covariance and gain by the reference, so that ``P`` converges under jitter.
 """
 
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,7 +24,7 @@ from .cache import FilterCache, StartPath
 from .fused import WIDTH, Blocks, FusedStep
 from .groups import CovarianceGroups
 from .noise import ProcessNoise, transition_block
-from .steps import Proposal, StepResult, general_step, group_products, product
+from .steps import Prior, Proposal, StepResult, general_step, group_products, product
 
 __all__ = ["DT_JITTER_RTOL", "FilterBank", "Prior", "Proposal", "StepResult"]
 
@@ -50,18 +38,6 @@ IntArray = NDArray[np.intp]
 DT_JITTER_RTOL = 0.1
 #: Distinct frame intervals whose (A, Q) blocks are kept.
 _BLOCK_CACHE_SIZE = 16
-
-
-class Prior(NamedTuple):
-    """A bank's prediction for the coming frame, per fiducial (``FilterBank.predict``).
-
-    Attributes:
-        position_mm: ``H·A·x``, (N, 3); NaN for uninitialised filters.
-        var_mm2: innovation variance ``S = H·P⁻·Hᵀ + R`` per axis, (N, 3).
-    """
-
-    position_mm: FloatArray
-    var_mm2: FloatArray
 
 
 class FilterBank:
@@ -246,15 +222,13 @@ class FilterBank:
     def propose(self, z_mm: FloatArray, dt_s: float) -> Proposal | None:
         """This frame's step as a single product, computed but not taken; or None.
 
-        Arguments as for ``step``: ``z_mm`` (N, 3) mm, ``dt_s`` s. The step exists when
-        every filter shares one covariance (frozen, replayed from its start path, or
-        built), every fiducial is seen (a finite row) and ``dt_s`` is the reference
-        interval or jitter of it. No filter changes until ``take``: a caller can look
-        at the innovations first (the spike gate) and, if it dislikes them, ``step``
-        with other measurements instead. (``z_mm`` is written into the buffer's scratch
-        columns, which every step overwrites before reading, and the start path may
-        gain the step, which is the same for every bank that reaches it.) None when the
-        frame needs another step.
+        Arguments as for ``step``. The step exists when every filter shares one
+        covariance, every fiducial is seen (a finite row) and ``dt_s`` is the reference
+        interval or jitter of it. No filter changes until ``take``: a caller can look at
+        the innovations first (the spike gate) and, if it dislikes them, ``step`` with
+        other measurements instead. (``z_mm`` is written into the buffer's scratch
+        columns, which every step overwrites before reading; the start path may gain
+        the step, the same for every bank that reaches it.)
         """
         # The group test first: cheaper than the sum, for a bank of several groups.
         # Any non-finite coordinate (not seen) makes the sum non-finite. (Checked
@@ -339,12 +313,11 @@ class FilterBank:
     def _join_path(self) -> StartPath | None:
         """The start path of a group that started on the last frame.
 
-        A whole bank whose reference interval is not a whole number of microseconds
-        (a tracker's jittering timestamps: a regular tracker's interval is, e.g.
-        5000 µs at 200 fps) joins a path within ``DT_JITTER_RTOL`` of it and takes that
-        path's interval as its reference, so that the streams of one jittering tracker
-        share one path. Any other group joins the path of its exact interval, and
-        stays the exact filter.
+        A whole bank whose reference interval is not a whole number of microseconds (a
+        jittering tracker's; a regular one's is, e.g., 5000 µs) joins a path within
+        ``DT_JITTER_RTOL`` of it and takes that path's interval as its reference, so
+        that the streams of one jittering tracker share one path. Any other group joins
+        the path of its exact interval, and stays the exact filter.
         """
         dt_s = self._dt_ref
         jittered = len(self.groups.sources) == 1 and not _whole_microseconds(dt_s)

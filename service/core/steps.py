@@ -1,4 +1,5 @@
-"""The three ways a ``FilterBank`` steps its filters, as functions of its buffer.
+"""The three ways a ``FilterBank`` steps its filters, as functions of its buffer, and
+what its steps and its prediction report.
 
 * ``product``: one covariance for every filter and every fiducial seen: the whole step
   is one (N, 18) × (18, 18) product with the group's fused step (``fused.py``).
@@ -72,6 +73,18 @@ class Proposal(NamedTuple):
     buffer: FloatArray
     fused: FusedStep
     frozen: bool
+
+
+class Prior(NamedTuple):
+    """A bank's prediction for the coming frame, per fiducial (``FilterBank.predict``).
+
+    Attributes:
+        position_mm: ``H·A·x``, (N, 3); NaN for uninitialised filters.
+        var_mm2: innovation variance ``S = H·P⁻·Hᵀ + R`` per axis, (N, 3).
+    """
+
+    position_mm: FloatArray
+    var_mm2: FloatArray
 
 
 def product(

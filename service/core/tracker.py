@@ -148,6 +148,7 @@ class ArrayTracker:
         self.n = n
         self.r_mm2 = np.asarray(r_mm2, dtype=np.float64)
         cache = cache if cache is not None else FilterCache()
+        switch = switch or SwitchSettings()
         self.adaptive: MotionAdaptiveFilter | None = None
         if moving_noise is not None:
             self.adaptive = MotionAdaptiveFilter(
@@ -156,7 +157,7 @@ class ArrayTracker:
                 moving_noise,
                 r_mm2,
                 p0_diag,
-                switch or SwitchSettings(),
+                switch,
                 moving_p0_diag,
                 fast_noise,
                 cache,
@@ -194,7 +195,13 @@ class ArrayTracker:
         self._all_tracking = np.full(n, TRACKING, dtype=np.int8)
         self._all_tracking.flags.writeable = False
         self.geometry = geometry
-        self.judge = ArrayJudge(n, geometry, self.r_mm2) if geometry is not None else None
+        # A covered fiducial is anchored while the array is as slow as the adaptive
+        # model's "still".
+        self.judge = (
+            ArrayJudge(n, geometry, self.r_mm2, switch.still_speed_mm_s)
+            if geometry is not None
+            else None
+        )
         self.vouch = (
             Vouch(geometry.geometry_mm, self.r_mm2, gate.nis_gate if gate else 30.0)
             if geometry is not None

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from kf_clients.sim.scenarios.paper import PAPER_GEOMETRY_MM
+from kf_service.core.array_judge import GeometrySettings
 from kf_service.core.covered import StepEstimate, StillAnchor, fuse, inv3, reconstruction_gain
 from kf_service.core.geometry import rigid_fit_masked
 
@@ -48,6 +49,8 @@ def test_reconstruction_gain_shows_fiducial_1s_lever_arm() -> None:
     assert traces == sorted(traces, reverse=True)
 
 
+#: The drift regression's lag: the default clearing window.
+LAG = GeometrySettings.clear_window
 R_MM2 = np.array([0.0225, 0.0225, 0.0441])
 
 
@@ -67,7 +70,7 @@ def test_still_anchor_finds_the_onset_and_carries_the_position() -> None:
     rng = np.random.default_rng(3)
     step = np.array([0.0, 0.0, 0.5])  # along the normal: what the pose cannot see
     truth, z = still_stream(rng, 80, onset=60, step=step, drift_mm=0.002)
-    anchor = StillAnchor(4, R_MM2, history=80)
+    anchor = StillAnchor(4, R_MM2, LAG, history=80)
     assert not anchor.start(0, others_of(0), 80)  # no history yet
     std = np.full((4, 3), 1.0)  # the filter at the first frame barely counts
     for k in range(80):
@@ -95,7 +98,7 @@ def test_still_anchor_finds_the_onset_and_carries_the_position() -> None:
 def test_still_anchor_weighs_a_precise_filter_before_the_onset() -> None:
     rng = np.random.default_rng(4)
     truth, z = still_stream(rng, 60, onset=40, step=np.array([0.4, 0.0, 0.0]), drift_mm=0.0)
-    anchor = StillAnchor(4, R_MM2, history=60)
+    anchor = StillAnchor(4, R_MM2, LAG, history=60)
     for k in range(60):
         std = np.full((4, 3), 1e-4 if 30 <= k < 50 else 1.0)  # converged around the onset
         anchor.push(z[k], truth[k], std, np.zeros((4, 3)), 0.005)
@@ -107,7 +110,7 @@ def test_still_anchor_weighs_a_precise_filter_before_the_onset() -> None:
 def test_still_anchor_refuses_a_span_without_a_step_or_too_short() -> None:
     rng = np.random.default_rng(5)
     truth, z = still_stream(rng, 80, onset=0, step=np.array([0.5, 0.0, 0.0]), drift_mm=0.0)
-    anchor = StillAnchor(4, R_MM2, history=80)
+    anchor = StillAnchor(4, R_MM2, LAG, history=80)
     for k in range(80):
         anchor.push(z[k], truth[k], np.full((4, 3), 0.05), np.zeros((4, 3)), 0.005)
     # The cover predates the span: no change point, so no anchor on the shifted point.
@@ -126,7 +129,7 @@ def test_still_anchor_learns_a_slow_drift_of_the_covered_fiducial() -> None:
     moved = drift * dt * np.arange(frames)[:, None]
     truth[:, 0] += moved
     z[:, 0] += moved
-    anchor = StillAnchor(4, R_MM2, history=80)
+    anchor = StillAnchor(4, R_MM2, LAG, history=80)
     errors = []
     for k in range(frames):
         anchor.push(z[k], truth[k], np.full((4, 3), 0.02), np.zeros((4, 3)), dt)
