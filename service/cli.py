@@ -37,6 +37,14 @@ class _StoppedWaitingError(Exception):
     """A signal arrived while the service waited for its router."""
 
 
+def default_instance(host: str, shard: Shard, standby: bool) -> str:
+    """The instance name when ``--instance`` is not given: the host's, told apart by the
+    shard and the standby role, so that an active and its standby (or two shards) on
+    one host never share a name (and so a liveliness token)."""
+    name = host if shard.count == 1 else f"{host}-shard{shard.index}of{shard.count}"
+    return f"{name}-standby" if standby else name
+
+
 def _shard(text: str) -> Shard:
     try:
         return Shard.parse(text)
@@ -109,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(exc, file=sys.stderr)
         return 2
-    instance = args.instance or socket.gethostname()
+    instance = args.instance or default_instance(socket.gethostname(), args.shard, args.standby)
     if not _INSTANCE.match(instance):
         print(f"--instance: {instance!r} must be letters, digits, '_', '-', '.'", file=sys.stderr)
         return 2

@@ -195,8 +195,9 @@ class LimitsConfig(_Section):
     #: With ``max_streams`` tracked, a new stream replaces the one silent longest if it
     #: has been silent this long, s.
     forget_after_s: PositiveFloat = 60.0
-    #: Arrays listed in one state reply (the rest are counted in ``arrays_total``).
-    state_max_arrays: int = Field(256, ge=1)
+    #: Arrays listed in one state reply (the rest are counted in ``arrays_total``): each
+    #: costs the worker ~0.2 ms per reply at 64 fiducials, hence the bound.
+    state_max_arrays: int = Field(256, ge=1, le=1024)
     #: State queries answered per second at most; more wait in a ring of 16 and the
     #: oldest are dropped.
     state_replies_per_s: PositiveFloat = 20.0

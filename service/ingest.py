@@ -23,13 +23,17 @@ import threading
 import time
 from collections import OrderedDict, deque
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 from .telemetry import StreamCounts
 from .wire import KeyExpressionError, RejectReason, parse_stream_key
 
-#: ``reject(counts, reason, key, detail)``: count and log a frame refused at ingest.
-Reject = Callable[[StreamCounts, RejectReason, str, str], None]
+if TYPE_CHECKING:  # the worker's record of a stream, kept here for it
+    from .streams import Stream
+
+#: ``reject(reason, key, detail)``: what to do of a frame refused (the metric by reason,
+#: the log); its stream's count is already taken, under the ingest's lock.
+Reject = Callable[[RejectReason, str, str], None]
 #: Keys of other shards' streams remembered at most (each costs a parse and a hash once).
 FOREIGN_KEYS = 65_536
 
@@ -69,7 +73,7 @@ class Inbox:
         #: Taken out of the table to make room; the worker drops its stream.
         self.evicted = False
         #: The worker's state of this stream (None until its first accepted frame).
-        self.stream: Any = None
+        self.stream: Stream | None = None
 
 
 class Taken(NamedTuple):
@@ -89,8 +93,8 @@ class Ingest:
         prefix: the key prefix.
         new_counts: makes the counts of a new stream (tracker, array) -> StreamCounts.
         unassigned: the counts of frames that belong to no stream.
-        reject: counts and logs a frame refused here (malformed key, full table,
-            oversize payload); called outside the lock.
+        reject: reports a frame refused here (malformed key, full table, oversize
+            payload) once its stream's count is taken; called outside the lock.
         max_streams: inboxes kept at most.
         forget_after_ns: silence after which an inbox may give its place to a new one.
         clock: monotonic ns (injected so that unit tests need not sleep).
@@ -125,8 +129,8 @@ class Ingest:
         #: Keys of other shards' streams seen (bounded: cleared when full).
         self._foreign: set[str] = set()
         self.accepting = True
-        #: Frames are taken in only while this instance serves its shard (a standby's
-        #: ingest files nothing).
+        #: Frames are filed only while this instance serves its shard (a standby's
+        #: ingest files nothing, and counts nothing).
         self.serving = True
 
     # -- Zenoh's threads ------------------------------------------------------------------
@@ -134,7 +138,7 @@ class Ingest:
     def offer(self, key: str, payload: bytes) -> None:
         """File one raw sample (Zenoh's callback): never raises, never waits."""
         arrival_ns = self._clock()
-        refused: tuple[StreamCounts, RejectReason, str] | None = None
+        refused: tuple[RejectReason, str] | None = None
         with self._lock:
             if not (self.accepting and self.serving) or key in self._foreign:
                 return
@@ -155,26 +159,43 @@ class Ingest:
                     self._ready.append(inbox)
                     self._wake.notify()
         if refused is not None:
-            self._reject(refused[0], refused[1], key, refused[2])
+            self._reject(refused[0], key, refused[1])
 
     def refuse(self, key: str, reason: RejectReason, detail: str) -> None:
         """Count a sample refused before it was copied (e.g. too large) against its
-        stream if it has one, else as unassigned."""
+        stream if it has one, else as unassigned (another shard's: ignored)."""
         with self._lock:
+            if not (self.accepting and self.serving) or key in self._foreign:
+                return
             inbox = self._inboxes.get(key)
+            if inbox is None and self._owns is not None:
+                try:
+                    if not self._owns(*parse_stream_key(self._prefix, "raw", key)):
+                        return
+                except KeyExpressionError:
+                    pass  # malformed: counted as unassigned below
             counts = self._unassigned if inbox is None else inbox.counts
             counts.received += 1
-        self._reject(counts, reason, key, detail)
+            counts.rejected += 1
+        self._reject(reason, key, detail)
+
+    def count_rejected(self, counts: StreamCounts) -> None:
+        """One more frame of ``counts``' stream rejected (the worker's refusals: counted
+        under the same lock as the ones refused here, which Zenoh's threads count)."""
+        with self._lock:
+            counts.rejected += 1
 
     def _new_inbox(
         self, key: str, arrival_ns: int
-    ) -> tuple[Inbox | None, tuple[StreamCounts, RejectReason, str] | None]:
-        """A new inbox for ``key`` (under the lock), or None with why it was refused."""
+    ) -> tuple[Inbox | None, tuple[RejectReason, str] | None]:
+        """A new inbox for ``key`` (under the lock), or None with why it was refused (its
+        count taken) or None, None for another shard's key."""
         try:
             tracker, array = parse_stream_key(self._prefix, "raw", key)
         except KeyExpressionError as exc:
             self._unassigned.received += 1
-            return None, (self._unassigned, "malformed", str(exc))
+            self._unassigned.rejected += 1
+            return None, ("malformed", str(exc))
         if self._owns is not None and not self._owns(tracker, array):
             if len(self._foreign) >= FOREIGN_KEYS:
                 self._foreign.clear()
@@ -184,10 +205,13 @@ class Ingest:
             oldest = next(iter(self._inboxes.values()))
             if arrival_ns - oldest.last_arrival_ns < self._forget_after_ns:
                 self._unassigned.received += 1
-                return None, (self._unassigned, "invalid", "too many streams")
+                self._unassigned.rejected += 1
+                return None, ("invalid", "too many streams")
             del self._inboxes[oldest.key]
             oldest.evicted = True
-            oldest.payload = None
+            if oldest.payload is not None:  # received, never to be published: shed
+                oldest.counts.shed_replaced += 1
+                oldest.payload = None
             self._evicted.append(oldest)
         inbox = Inbox(key, tracker, array, self._new_counts(tracker, array))
         self._inboxes[key] = inbox
@@ -211,12 +235,17 @@ class Ingest:
         return None
 
     def clear(self) -> list[Inbox]:
-        """Empty the table (this instance stopped serving its shard); the inboxes it held."""
+        """Empty the table (this instance stopped serving its shard); the inboxes it held.
+
+        A frame still waiting is counted shed: it was received and is not published.
+        """
         with self._lock:
             inboxes = list(self._inboxes.values())
             self._inboxes.clear()
             self._ready.clear()
             for inbox in inboxes:
+                if inbox.payload is not None:
+                    inbox.counts.shed_replaced += 1
                 inbox.evicted, inbox.payload = True, None
             inboxes += self._evicted
             self._evicted = []

@@ -178,6 +178,32 @@ class ArrayPipeline:
         """The clear edges of every active alert, for a stream the service drops."""
         return self.alerts.clear_all(self._last, message)
 
+    def waited_ns(self, frame: RawFrame, arrival_ns: int) -> int:
+        """How much later than the stream's cadence ``frame`` arrived, ns (≥ 0).
+
+        Frames of a stream arrive as far apart as they were captured: a frame whose
+        arrival gap since the last accepted one exceeds its capture gap (``t_ns``) waited
+        somewhere before the service stamped it (in the socket, while the process was
+        stalled), by that much. No clock synchronisation is needed: both gaps are
+        differences on one clock each.
+        """
+        if self.last_arrival_ns is None or frame.t_ns <= self.last_t_ns:
+            return 0
+        late = (arrival_ns - self.last_arrival_ns) - (frame.t_ns - self.last_t_ns)
+        return late if late > 0 else 0
+
+    def published(self) -> None:
+        """The last filtered frame was published: the next is not these filters' first.
+
+        (A first frame shed after its step leaves ``restarted`` on the next one, so that
+        the frame a UI does get says the filters began anew.)"""
+        self._fresh = False
+
+    @property
+    def shedding(self) -> bool:
+        """Frames were shed since ``overload`` last cleared (the timer will clear it)."""
+        return self.alerts.shedding
+
     @property
     def active(self) -> dict[tuple[str, int | None], Alert]:
         """Active alerts by (kind, fiducial)."""
@@ -244,7 +270,9 @@ class ArrayPipeline:
         if frame.seq == self.last_seq:
             raise FrameRejectedError("duplicate", f"seq {frame.seq} again")
         if frame.seq < self.last_seq:
-            if frame.seq == 0 and frame.t_ns > self.last_t_ns:
+            # seq 0 with a later t_ns: the tracker restarted. If the service shed frames
+            # since the last one it took, the restart's first frames may be among them.
+            if frame.t_ns > self.last_t_ns and frame.seq <= shed:
                 return None
             raise FrameRejectedError("out_of_order", f"seq {frame.seq} after {self.last_seq}")
         if frame.t_ns <= self.last_t_ns:
@@ -285,7 +313,6 @@ class ArrayPipeline:
     # -- the published frame ---------------------------------------------------------------
 
     def _filtered(self, frame: RawFrame, result: TrackResult) -> FilteredFrame:
-        fresh, self._fresh = self._fresh, False
         positions = result.position_mm.tolist()
         velocities = result.velocity_mm_s.tolist()
         stds = result.std_mm.tolist()
@@ -317,7 +344,7 @@ class ArrayPipeline:
             fiducials=fiducials,
             pose=self._pose(result),
             instance=self.instance,
-            restarted=fresh,
+            restarted=self._fresh,
         )
 
     def _pose(self, result: TrackResult) -> Pose | None:

@@ -180,6 +180,11 @@ class StreamAlerts:
         self._stale = False
         return [self.edge(at, "stale", None, False, None, "frames again")]
 
+    @property
+    def shedding(self) -> bool:
+        """Frames were shed since ``overload`` last cleared (or was never raised)."""
+        return self._last_shed_ns is not None
+
     def shed(self, at: At, now_ns: int, frames: int) -> list[Alert]:
         """``frames`` were shed at ``now_ns``: raises ``overload``."""
         self._last_shed_ns = now_ns

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from .assembly import build_tracker
 from .config import ArrayConfig, ServiceConfig
 from .pipeline import ArrayPipeline
-from .telemetry import StreamCounts
 from .transport import Bus, Publisher
 
 
@@ -64,14 +63,14 @@ class Stream:
     """The worker's state of one (tracker, array) stream.
 
     Attributes:
+        key: its raw key, ``{prefix}/raw/{tracker}/{array}``.
         pipeline: its sequence rules, tracker and alert state.
         publish: its filtered frames' publisher.
-        counts: its per-frame metrics (shared with its inbox).
         shed_pending: frames shed since the last frame the pipeline accepted: they are
             in its next seq gap, and neither dropped nor absences.
     """
 
+    key: str
     pipeline: ArrayPipeline
     publish: StreamPublisher
-    counts: StreamCounts
     shed_pending: int = 0

@@ -3,15 +3,18 @@ worker's (``tools.ToolBook``), counted and logged (rate-limited)."""
 
 from __future__ import annotations
 
+import threading
 from collections import deque
+from collections.abc import Callable
 
 from .ratelimit import RateLimitedLog
 from .telemetry import Metrics
 from .tools import ToolBook
 from .wire import KeyExpressionError, parse_stream_key
 
-#: Definitions waiting for the worker at most (a few per tracker; the oldest go beyond).
-TOOL_QUEUE = 256
+#: Definitions waiting for the worker at most: more are refused, counted and logged (a
+#: service that starts among 4096 trackers hears them all at once, by its query).
+TOOL_QUEUE = 4096
 
 
 class ToolIntake:
@@ -22,6 +25,8 @@ class ToolIntake:
         book: where definitions are judged and kept.
         metrics: for ``kf_tool_definitions_total``.
         accepted_log, refused_log: where accepted and refused ones are logged.
+        owns: whether a (tracker, array) is this instance's: other shards' definitions
+            are ignored (not kept, not counted).
     """
 
     def __init__(
@@ -31,17 +36,32 @@ class ToolIntake:
         metrics: Metrics,
         accepted_log: RateLimitedLog,
         refused_log: RateLimitedLog,
+        owns: Callable[[str, str], bool] | None = None,
     ) -> None:
         self._prefix = prefix
         self.book = book
         self._metrics = metrics
         self._accepted_log = accepted_log
         self._refused_log = refused_log
-        self._waiting: deque[tuple[str, bytes]] = deque(maxlen=TOOL_QUEUE)
+        self._owns = owns
+        self._lock = threading.Lock()
+        self._waiting: deque[tuple[str, bytes | None]] = deque()
 
     def heard(self, key: str, payload: bytes) -> None:
-        """A definition arrived (Zenoh's thread, a subscription or a query's reply)."""
-        self._waiting.append((key, payload))
+        """A definition arrived (Zenoh's threads: a subscription or a query's reply)."""
+        self._file(key, payload)
+
+    def too_large(self, key: str, size: int) -> None:
+        """A definition larger than the payload limit arrived (not copied): refused."""
+        self._file(key, None)
+
+    def _file(self, key: str, payload: bytes | None) -> None:
+        with self._lock:
+            if len(self._waiting) < TOOL_QUEUE:
+                self._waiting.append((key, payload))
+                return
+        self._metrics.tool_definitions.labels(outcome="refused").inc()
+        self._refused_log.warning("tool", f"{key[:200]}: refused, {TOOL_QUEUE} waiting already")
 
     @property
     def pending(self) -> bool:
@@ -51,13 +71,23 @@ class ToolIntake:
     def take(self) -> list[tuple[str, str]]:
         """Judge the waiting definitions; the (tracker, array) whose geometry changed."""
         changed = []
-        while self._waiting:
-            key, payload = self._waiting.popleft()
+        while True:
+            with self._lock:
+                if not self._waiting:
+                    break
+                key, payload = self._waiting.popleft()
             try:
                 tracker, array = parse_stream_key(self._prefix, "geometry", key)
             except KeyExpressionError as exc:
                 self._metrics.tool_definitions.labels(outcome="refused").inc()
                 self._refused_log.warning("tool", str(exc))
+                continue
+            if self._owns is not None and not self._owns(tracker, array):
+                continue  # another shard's array
+            if payload is None:
+                self._metrics.tool_definitions.labels(outcome="refused").inc()
+                self._refused_log.warning("tool", f"definition of {tracker}/{array} refused:"
+                                          " larger than limits.max_payload_bytes")  # fmt: skip
                 continue
             heard = self.book.offer(tracker, array, payload)
             outcome = "accepted" if heard.accepted else "refused"

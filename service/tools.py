@@ -14,14 +14,16 @@ No I/O here: the service hands payloads in and asks which geometry a stream gets
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Literal
 
 import msgspec
 from pydantic import ValidationError
 
+from .acceptance import MAX_ABS_COORD_MM, MAX_FIDUCIALS
 from .config import ArrayConfig
-from .wire import TOOL_DECODER, ToolDefinition, ToolState
+from .wire import PROTOCOL_VERSION, TOOL_DECODER, ToolDefinition, ToolState
 
 Source = Literal["yaml", "bus", "none"]
 
@@ -52,43 +54,48 @@ class ToolBook:
 
     Args:
         yaml_arrays: the configuration's ``arrays`` (by array name, for every tracker).
-        capacity: definitions kept at most (one per stream the service may track).
+        capacity: definitions kept at most (one per stream the service may track); past
+            it, the one heard longest ago makes room.
     """
 
     def __init__(self, yaml_arrays: tuple[ArrayConfig, ...], capacity: int) -> None:
         self._yaml = {entry.name: entry for entry in yaml_arrays}
         self._capacity = capacity
-        self._heard: dict[tuple[str, str], _Entry] = {}
+        self._heard: OrderedDict[tuple[str, str], _Entry] = OrderedDict()
 
     def offer(self, tracker: str, array: str, payload: bytes) -> Heard:
         """Take the definition ``payload`` (JSON) published for ``tracker/array``."""
         key = (tracker, array)
-        before = self.geometry(tracker, array)
+        before = self.geometry(tracker, array)[0]
         try:
             definition = TOOL_DECODER.decode(payload)
             geometry = _validated(array, definition)
         except (msgspec.DecodeError, ValueError) as exc:
             refused = str(exc)
             previous = self._heard.get(key)
-            if previous is not None or len(self._heard) < self._capacity:
-                # A refused definition replaces nothing: a valid earlier one stays in use.
-                kept = None if previous is None else previous.geometry
-                self._heard[key] = _Entry(kept, refused)
+            # A refused definition replaces nothing: a valid earlier one stays in use.
+            self._keep(key, _Entry(None if previous is None else previous.geometry, refused))
             return Heard(False, f"definition of {tracker}/{array} refused: {refused}", False)
-        if key not in self._heard and len(self._heard) >= self._capacity:
-            return Heard(False, f"definition of {tracker}/{array} refused: too many", False)
         yaml = self._yaml.get(array)
         if yaml is not None:
             same = _same_geometry(yaml, geometry)
             note = None if same else "the YAML's arrays entry differs and wins"
-            self._heard[key] = _Entry(geometry, note)
+            self._keep(key, _Entry(geometry, note))
             message = f"definition of {tracker}/{array} " + (
                 "agrees with the YAML" if same else "disagrees with the YAML, which wins"
             )
             return Heard(True, message, False)
-        self._heard[key] = _Entry(geometry, None)
-        changed = before[0] != geometry
+        self._keep(key, _Entry(geometry, None))
+        # The same tool published again (with float jitter, say) changes nothing.
+        changed = before is None or not _same_geometry(before, geometry)
         return Heard(True, f"using the definition of {tracker}/{array}", changed)
+
+    def _keep(self, key: tuple[str, str], entry: _Entry) -> None:
+        """Keep ``entry`` as the newest; the one heard longest ago goes past capacity."""
+        self._heard[key] = entry
+        self._heard.move_to_end(key)
+        while len(self._heard) > self._capacity:
+            self._heard.popitem(last=False)
 
     def geometry(self, tracker: str, array: str) -> tuple[ArrayConfig | None, Source]:
         """The geometry ``tracker/array`` uses and where it came from."""
@@ -113,23 +120,33 @@ class ToolBook:
         )
 
     def heard(self) -> list[tuple[str, str]]:
-        """The (tracker, array) of every definition heard, in the order first heard."""
+        """The (tracker, array) of every definition kept, heard longest ago first."""
         return list(self._heard)
 
 
 def _validated(array: str, definition: ToolDefinition) -> ArrayConfig:
-    """``definition`` as an ``arrays:`` entry named ``array``, validated as the YAML's.
+    """``definition`` as an ``arrays:`` entry named ``array``, validated as the YAML's,
+    within the limits of a raw frame (at most ``MAX_FIDUCIALS`` fiducials, coordinates
+    within ±``MAX_ABS_COORD_MM``).
 
     Raises:
-        ValueError: with the first reason (pydantic's message, or a duplicate id).
+        ValueError: with the first reason (pydantic's message, or a limit's).
     """
+    if definition.v != PROTOCOL_VERSION:
+        raise ValueError(f"unsupported payload version v={definition.v}")
     ids = [f.id for f in definition.fiducials]
+    if len(ids) > MAX_FIDUCIALS:
+        raise ValueError(f"{len(ids)} fiducials (> {MAX_FIDUCIALS})")
     if len(set(ids)) != len(ids):
         raise ValueError(f"duplicate fiducial ids in {ids}")
+    if not all(abs(c) <= MAX_ABS_COORD_MM for f in definition.fiducials for c in f.xyz):
+        raise ValueError("a coordinate is non-finite or beyond ±10 m")
     try:
-        return ArrayConfig.model_validate(
+        # Validated under a placeholder name: the array's name is the key's chunk,
+        # already a valid one, and may hold characters the YAML's names do not.
+        validated = ArrayConfig.model_validate(
             {
-                "name": array,
+                "name": "tool",
                 "fiducials": {f.id: f.xyz for f in definition.fiducials},
                 "fre_max_mm": definition.fre_max_mm,
             }
@@ -138,6 +155,7 @@ def _validated(array: str, definition: ToolDefinition) -> ArrayConfig:
         first = exc.errors()[0]
         where = ".".join(str(part) for part in first["loc"]) or "definition"
         raise ValueError(f"{where}: {first['msg']}") from exc
+    return validated.model_copy(update={"name": array})
 
 
 #: Two geometries whose fiducials agree this closely are the same tool, mm.

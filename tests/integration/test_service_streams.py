@@ -116,7 +116,10 @@ def test_an_error_in_one_stream_does_not_stop_the_timer(
     service, _bus, _watcher = service_on_bus
     for name in ("a", "b"):
         offer(service, name, 0)
-    broken = service._streams["kf/raw/t/a"].pipeline
+    table = service.frames.table
+    broken_stream, other = table.get("kf/raw/t/a"), table.get("kf/raw/t/b")
+    assert broken_stream is not None and other is not None
+    broken = broken_stream.pipeline
 
     def fails(_now_ns: int) -> list[Alert]:
         raise RuntimeError("a bug")
@@ -126,4 +129,4 @@ def test_an_error_in_one_stream_does_not_stop_the_timer(
     service.tick(time.monotonic_ns())  # must not raise
     assert service.metrics.registry.get_sample_value("kf_internal_errors_total") == 1.0
     # The other stream was still checked: it is stale.
-    assert ("stale", None) in service._streams["kf/raw/t/b"].pipeline.active
+    assert ("stale", None) in other.pipeline.active

@@ -29,8 +29,7 @@ class Refusals:
     def __init__(self) -> None:
         self.seen: list[tuple[RejectReason, str, str]] = []
 
-    def __call__(self, counts: StreamCounts, reason: RejectReason, key: str, detail: str) -> None:
-        counts.rejected += 1
+    def __call__(self, reason: RejectReason, key: str, detail: str) -> None:
         self.seen.append((reason, key, detail))
 
 
@@ -160,6 +159,17 @@ def test_a_stream_whose_first_frame_is_refused_holds_no_place() -> None:
     assert not ingest.discard(femur)  # a frame waits in it: it stays
 
 
+def test_stopping_to_serve_counts_the_waiting_frames_shed() -> None:
+    clock, refusals = Clock(), Refusals()
+    ingest, _ = make_ingest(clock, refusals)
+    ingest.offer("kf/raw/cam/femur", raw(0))
+    ingest.offer("kf/raw/cam/femur", raw(1))  # overtakes seq 0
+    [inbox] = ingest.clear()
+    counts = inbox.counts
+    assert counts.received == 2 == counts.published + counts.rejected + counts.shed
+    assert ingest.inboxes() == [] and ingest.take(0.0) is None
+
+
 def test_nothing_is_taken_after_close() -> None:
     clock, refusals = Clock(), Refusals()
     ingest, _ = make_ingest(clock, refusals)
@@ -181,6 +191,9 @@ def test_another_shards_streams_are_ignored_and_not_counted() -> None:
     assert [i.array for i in ingest.inboxes()] == ["mine"]
     assert ingest.inboxes()[0].counts.received == 3
     assert unassigned.received == 0 and not refusals.seen
-    ingest.serving = False  # a standby files nothing at all
+    ingest.refuse("kf/raw/cam/theirs", "malformed", "too big")  # another shard's: not counted
+    assert unassigned.received == 0 and not refusals.seen
+    ingest.serving = False  # a standby files nothing at all, and counts nothing
     ingest.offer("kf/raw/cam/mine", raw(3))
-    assert ingest.inboxes()[0].counts.received == 3
+    ingest.refuse("kf/raw/cam/mine", "malformed", "too big")
+    assert ingest.inboxes()[0].counts.received == 3 and not refusals.seen

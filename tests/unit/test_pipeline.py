@@ -298,3 +298,37 @@ def test_repeats_mark_every_active_alert_and_outputs_name_the_instance() -> None
     cleared = pipeline.on_frame(frame(3), arrival_ns=3 * PERIOD_NS + 10**9).alerts
     assert {(a.kind, a.active) for a in cleared} == {("stale", False), ("missing", False)}
     assert pipeline.repeats() == []
+
+
+def test_a_frame_that_waited_outside_the_service_is_measured_by_the_streams_cadence() -> None:
+    pipeline = make_pipeline()
+    assert pipeline.waited_ns(frame(0), arrival_ns=0) == 0  # nothing to compare with yet
+    feed(pipeline, [frame(0), frame(1)])  # arrivals 0 and 5 ms, as captured
+    # Frame 2 arrives 300 ms after frame 1 though captured 5 ms after it: it waited.
+    assert pipeline.waited_ns(frame(2), arrival_ns=PERIOD_NS + 300_000_000) == 295_000_000
+    # On time, or early (a burst after a wait), it did not.
+    assert pipeline.waited_ns(frame(2), arrival_ns=2 * PERIOD_NS) == 0
+    assert pipeline.waited_ns(frame(2), arrival_ns=PERIOD_NS + 10_000) == 0
+
+
+def test_restarted_stays_until_a_frame_of_the_new_filters_is_published() -> None:
+    pipeline = make_pipeline()
+    first = pipeline.on_frame(frame(0), arrival_ns=0).filtered
+    assert first is not None and first.restarted
+    # That frame was shed after its step (not published): the next one says it.
+    second = pipeline.on_frame(frame(1), arrival_ns=PERIOD_NS).filtered
+    assert second is not None and second.restarted
+    pipeline.published()
+    third = pipeline.on_frame(frame(2), arrival_ns=2 * PERIOD_NS).filtered
+    assert third is not None and not third.restarted
+
+
+def test_a_restart_whose_first_frames_were_shed_is_still_a_restart() -> None:
+    pipeline = make_pipeline()
+    feed(pipeline, [frame(k) for k in range(10)])
+    # The tracker restarts: seq 0, 1, 2 are shed by the service, seq 3 is taken.
+    restart = pipeline.on_frame(frame(3, t_ns=T0_NS + 20 * PERIOD_NS), 20 * PERIOD_NS, shed=3)
+    assert restart.rejected is None and restart.restarted
+    # Without shedding, a lower seq than the last is out of order, as ever.
+    late = pipeline.on_frame(frame(1, t_ns=T0_NS + 21 * PERIOD_NS), 21 * PERIOD_NS, shed=0)
+    assert late.rejected is not None and late.rejected.reason == "out_of_order"

@@ -67,10 +67,34 @@ def test_the_yaml_wins_and_a_disagreement_is_noted() -> None:
     assert book.state("cam0", "femur").refused == "the YAML's arrays entry differs and wins"
 
 
-def test_the_book_is_bounded() -> None:
+def test_the_book_is_bounded_and_the_oldest_makes_room() -> None:
     book = ToolBook((), capacity=2)
     for name in ("a", "b"):
         assert book.offer("cam0", name, definition(PAPER)).accepted
-    third = book.offer("cam0", "c", definition(PAPER))
-    assert not third.accepted and "too many" in third.message
-    assert book.heard() == [("cam0", "a"), ("cam0", "b")]
+    book.offer("cam0", "a", definition(PAPER))  # a heard again: b is now the oldest
+    assert book.offer("cam0", "c", definition(PAPER)).accepted
+    assert book.heard() == [("cam0", "a"), ("cam0", "c")]
+    assert book.geometry("cam0", "b") == (None, "none")
+
+
+def test_definitions_keep_within_a_raw_frames_limits() -> None:
+    book = ToolBook((), capacity=8)
+    many = {i: (float(i), float(i * i % 97), float(i % 7)) for i in range(1, 66)}
+    assert "65 fiducials (> 64)" in book.offer("cam0", "big", definition(many)).message
+    far = {**PAPER, 4: (92.5, -132.5, 1e200)}
+    assert "beyond" in book.offer("cam0", "far", definition(far)).message
+    v2 = encode(ToolDefinition([ToolFiducial(i, xyz) for i, xyz in PAPER.items()], v=2))
+    assert "version" in book.offer("cam0", "v2", v2).message
+    # Any key chunk names an array, as raw keys do (not only the YAML's characters).
+    assert book.offer("cam0", "fémur:1", definition(PAPER)).accepted
+    geometry, _ = book.geometry("cam0", "fémur:1")
+    assert geometry is not None and geometry.name == "fémur:1"
+
+
+def test_the_same_tool_again_within_float_jitter_changes_nothing() -> None:
+    book = ToolBook((), capacity=8)
+    assert book.offer("cam0", "femur", definition(PAPER)).changed
+    jitter = {i: (x + 1e-9, y, z) for i, (x, y, z) in PAPER.items()}
+    assert not book.offer("cam0", "femur", definition(jitter)).changed
+    moved = {**PAPER, 1: (-157.5, 157.5, 2.0)}
+    assert book.offer("cam0", "femur", definition(moved)).changed
