@@ -5,9 +5,9 @@ one run, interleaved batch by batch so that a busy machine slows both alike:
 
 * ``SVD``: ``geometry._kabsch``, what ``RigidFitter.fit`` ran for every fit before;
 * ``fitter``: ``RigidFitter.fit`` as the tracker calls it (cache look-up, conversion to
-  floats, ``_fit_small``, numpy results), every row selected — for M = 16 it is the SVD
-  path, as ``SMALL_FIT_ROWS`` says;
-* ``QCP forced``: ``geometry._fit_small`` alone, for any M.
+  floats, ``qcp.fit_small``, numpy results), every row selected — for M = 16 it is the
+  SVD path, as ``SMALL_FIT_ROWS`` says;
+* ``QCP forced``: ``qcp.fit_small`` alone, for any M.
 
 The points are the geometry under a random rotation and a 1.2 m translation with the
 tracker's noise (0.15/0.15/0.21 mm); M = 3 and 4 are the paper's (coplanar) array, larger
@@ -27,7 +27,7 @@ from collections.abc import Callable
 import numpy as np
 
 from kf_clients.sim.scenarios.paper import PAPER_GEOMETRY_MM
-from kf_service.core import geometry
+from kf_service.core import geometry, qcp
 
 NOISE_MM = np.array([0.15, 0.15, 0.21])
 BATCH = 20
@@ -56,15 +56,15 @@ def contenders(g: np.ndarray, points: np.ndarray) -> dict[str, Callable[[], obje
     """The three ways to fit ``points`` (M, 3) to the geometry ``g`` (M, 3), as thunks."""
     g_mean = g.mean(axis=0)
     g0 = g - g_mean
-    small = geometry._SmallGeometry.of(g0, g_mean)
+    small = qcp.SmallGeometry.of(g0, g_mean)
     fitter = geometry.RigidFitter(g)
     every = np.ones(g.shape[0], dtype=bool)
     # A well-conditioned set: the quaternion path answers rather than decline.
-    assert geometry._fit_small(small, points.tolist()) is not None
+    assert qcp.fit_small(small, points.tolist()) is not None
     return {
         "svd": lambda: geometry._kabsch(g0, g_mean, points),
         "fitter": lambda: fitter.fit(points, every),
-        "qcp": lambda: geometry._fit_small(small, points.tolist()),
+        "qcp": lambda: qcp.fit_small(small, points.tolist()),
     }
 
 

@@ -33,6 +33,8 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from .geometry import rigid_motion_design
+
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
@@ -289,14 +291,9 @@ def reconstruction_gain(geometry_mm: FloatArray, others: BoolArray, row: int) ->
     """
     g = geometry_mm[others]
     centre = g.mean(axis=0)
-    design = np.zeros((3 * g.shape[0], 6))
-    for k, (gx, gy, gz) in enumerate((g - centre).tolist()):
-        # A small rigid motion moves point k by τ + ω × g_k.
-        design[3 * k : 3 * k + 3, :3] = np.eye(3)
-        design[3 * k : 3 * k + 3, 3:] = [[0.0, gz, -gy], [-gz, 0.0, gx], [gy, -gx, 0.0]]
-    x, y, z = (geometry_mm[row] - centre).tolist()
-    at_row = np.hstack([np.eye(3), [[0.0, z, -y], [-z, 0.0, x], [y, -x, 0.0]]])
-    jac = at_row @ np.linalg.pinv(design)
+    # A small rigid motion moves point k by τ + ω × g_k, and ``row`` likewise.
+    at_row = rigid_motion_design((geometry_mm[row] - centre)[None])
+    jac = at_row @ np.linalg.pinv(rigid_motion_design(g - centre))
     gain: FloatArray = jac @ jac.T
     return gain
 

@@ -146,7 +146,7 @@ class OcclusionDetector:
                 # Raised on a frame whose measurement the spike gate held back (a step
                 # trips it for a frame or two): size the shift from the measurement
                 # itself rather than raise the alert without a value.
-                placed_row = fit.rotation @ g[row] + fit.translation_mm
+                placed_row = fit.place(g[row])
                 shift[row] = float(np.linalg.norm(frame.measured_mm[row] - placed_row))
             if not self.latch.latched[row]:
                 # Uncovered: its filters spent the cover following the shifted point and
@@ -179,7 +179,7 @@ class OcclusionDetector:
                 leave_out[row] = z_mm[row] - anchored_mm
         elif seen:
             g = self.settings.geometry_mm
-            leave_out[row] = z_mm[row] - (fit.rotation @ g[row] + fit.translation_mm)
+            leave_out[row] = z_mm[row] - fit.place(g[row])
         window = self.clear_window
         window.push_rows(leave_out.tolist())
         mean = np.array(window.mean_rows()[row])

@@ -1,8 +1,8 @@
 """Detectors for a covered fiducial: spike gate, windowed step tests, hysteresis.
 
-Three pure pieces, each tested on its own:
+Pure pieces, each tested on its own:
 
-* ``nis_gate``: a single-frame spike (a cover being put on or taken off) is a huge
+* ``gate_rows``: a single-frame spike (a cover being put on or taken off) is a huge
   innovation on one fiducial while the others agree with their predictions. It is
   rejected (the filter predicts only) unless too many fiducials jump together, which
   is the array moving, not a spike, or the same fiducial has already been rejected
@@ -12,13 +12,18 @@ Three pure pieces, each tested on its own:
   missing frames skipped. A step of size ``b`` under white noise ``σ`` has, after ``W``
   frames, a window mean whose squared Mahalanobis length is ``W·b²/σ²`` (non-central
   χ², 3 dof): the optimal fixed-window test for a step of unknown direction.
+* ``StepTest``: the window mean of the measurements against the filter's own past
+  prediction.
 * ``OcclusionLatch``: hysteresis per fiducial. Raise after ``confirm_frames``
   consecutive frames above ``on_level`` (only one fiducial at a time: the statistics of
   a 4-fiducial array cannot tell two covered fiducials apart); clear after
   ``clear_frames`` consecutive frames below ``off_level``.
 
-The step test against the filter's past prediction (``StepTest``) and the rigid-fit
-deletion statistic (``geometry.DeletionTest``) feed the latch; ``tracker.ArrayTracker`` combines
+At N = 4 a frame is twelve numbers, and each numpy call on them costs more than the
+arithmetic: the gate, the windows and the step test run on plain floats, in numpy's
+order of operations (``tests/unit/numpy_references.py`` holds numpy versions that the
+tests compare them with). The step test and the rigid-fit deletion statistic
+(``geometry.DeletionTest``) feed the latch; ``detector.OcclusionDetector`` combines
 them. All statistics are dimensionless (normalised by the noise variance).
 """
 
@@ -35,20 +40,17 @@ BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int64]
 
 
-def nis_gate(
-    nis: FloatArray,
-    gate: float,
-    over_run: IntArray,
-    max_consecutive: int,
-) -> BoolArray:
-    """Which fiducials' measurements to reject this frame, (N,).
+def gate_rows(
+    nis: list[float], gate: float, over_run: list[int], max_consecutive: int
+) -> list[bool]:
+    """Which fiducials' measurements to reject this frame, N of them.
 
     Args:
         nis: predicted NIS ``yᵀS⁻¹y`` of this frame's measurement per fiducial, NaN where
-            there is none, (N,).
+            there is none, N of them.
         gate: reject above this (χ², 3 dof; 30 is exceeded by chance once in ~10⁶).
         over_run: consecutive frames, before this one, that each fiducial's NIS was
-            above the gate, (N,).
+            above the gate, N of them.
         max_consecutive: after this many frames above the gate in a row a fiducial is
             no longer rejected until its NIS comes back below once: a step, not a spike.
 
@@ -58,14 +60,6 @@ def nis_gate(
     at least two others agree with their predictions, and with one or two seen the
     array's own acceleration (a turn about the other) looks the same.
     """
-    rows = gate_rows(nis.tolist(), gate, over_run.tolist(), max_consecutive)
-    return np.array(rows, dtype=np.bool_).reshape(nis.shape)
-
-
-def gate_rows(
-    nis: list[float], gate: float, over_run: list[int], max_consecutive: int
-) -> list[bool]:
-    """``nis_gate`` on plain lists (what the tracker calls: at N = 4 it is cheaper)."""
     over = [
         gate < value < math.inf and run < max_consecutive
         for value, run in zip(nis, over_run, strict=True)
@@ -79,9 +73,7 @@ def gate_rows(
 class WindowMean:
     """Sliding mean over the last ``window`` frames of an (N, 3) signal; NaN rows skipped.
 
-    Kept in plain floats: at N = 4 a frame is twelve numbers, and each numpy call on
-    them costs more than the arithmetic. The running sums are updated in numpy's order
-    (``sum + (new − old)``), so the means are the same to the bit.
+    The running sums are updated in numpy's order (``sum + (new − old)``).
 
     Args:
         n: rows (fiducials).
@@ -97,12 +89,8 @@ class WindowMean:
         self._count = [0.0] * n
         self._k = 0
 
-    def push(self, values: FloatArray) -> None:
-        """Add one frame, (N, 3); rows with NaN count as not seen."""
-        self.push_rows(values.tolist())
-
     def push_rows(self, rows: list[list[float]]) -> None:
-        """``push`` of a frame given as N rows of three floats."""
+        """Add one frame, N rows of three floats; a row with NaN counts as not seen."""
         slot = self._k % self.window
         old_values, old_seen = self._values[slot], self._seen[slot]
         values: list[Vector3] = []
@@ -135,21 +123,14 @@ class WindowMean:
             self._count[i] = 0.0
 
     @property
-    def count(self) -> FloatArray:
-        """Frames currently in each row's window, (N,)."""
-        return np.array(self._count)
-
-    @property
     def count_rows(self) -> list[float]:
-        """``count`` as a list (a view of the window's own: do not modify)."""
+        """Frames currently in each row's window, N of them (the window's own list: do
+        not modify)."""
         return self._count
 
-    def mean(self) -> FloatArray:
-        """The window mean per row, (N, 3); NaN for rows with no frame in the window."""
-        return np.array(self.mean_rows())
-
     def mean_rows(self) -> list[Vector3]:
-        """``mean`` as N rows of three floats."""
+        """The window mean per row, N rows of three floats; NaN (or ±inf, as numpy
+        divides a rounding residue by 0) for rows with no frame in the window."""
         return [
             (x / count, y / count, z / count)
             if count
@@ -261,20 +242,11 @@ class StepTest:
                 for part in frame:
                     part[i] = unknown
 
-    def statistic(self, dt_s: float) -> FloatArray:
-        """The step statistic per fiducial, (N,).
+    def statistic_rows(self, dt_s: float) -> list[float]:
+        """The step statistic per fiducial, N of them.
 
         NaN for a fiducial whose window holds fewer than ``W/2`` frames, and for all of
         them when fewer than three have a statistic or the array itself moved.
-        """
-        return np.array(self.statistic_rows(dt_s))
-
-    def statistic_rows(self, dt_s: float) -> list[float]:
-        """``statistic`` as a list.
-
-        Plain floats throughout (N rows of three axes: numpy's per-call cost would be
-        most of the time), in numpy's order of operations, so that every value is the
-        one the array version gave, to the bit.
         """
         w = self.window
         # The oldest frame kept: the state before the window.

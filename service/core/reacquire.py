@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .covered import reconstruction_gain
-from .geometry import RigidFitter
+from .geometry import RigidFitter, rigid_motion_design
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -99,7 +99,7 @@ class Vouch:
         if fit is None:
             return None
         rotation = fit.rotation
-        placed = rotation @ self.geometry_mm[row] + fit.translation_mm
+        placed = fit.place(self.geometry_mm[row])
         # Cov = R + r̄·Rot·K·Rotᵀ: the measurement's noise and the placement's, the others'
         # noise carried over by the lever arm (K in the array frame).
         cov = self._r + self._r_mean * (rotation @ self._gain(others, row) @ rotation.T)
@@ -160,11 +160,7 @@ def rigid_rate(points_mm: FloatArray, rates: FloatArray, at_mm: FloatArray) -> F
         one: FloatArray = rates[0].copy()
         return one
     centre = points_mm.mean(axis=0)
-    design = np.zeros((3 * m, 6))
-    for k, (dx, dy, dz) in enumerate((points_mm - centre).tolist()):
-        # ω × d = −d × ω = −[d]× ω
-        design[3 * k : 3 * k + 3, :3] = np.eye(3)
-        design[3 * k : 3 * k + 3, 3:] = [[0.0, dz, -dy], [-dz, 0.0, dx], [dy, -dx, 0.0]]
+    design = rigid_motion_design(points_mm - centre)
     solution = np.linalg.lstsq(design, rates.reshape(-1), rcond=None)[0]
     u, omega = solution[:3], solution[3:]
     out: FloatArray = np.asarray(u + np.cross(omega, at_mm - centre), dtype=np.float64)

@@ -221,7 +221,7 @@ class Reconstructor:
         g, position = self.settings.geometry_mm, result.position_mm
         rotation = fit.rotation
         for row in set(anchor.anchors) | set(steps):
-            rebuilt = rotation @ g[row] + fit.translation_mm
+            rebuilt = fit.place(g[row])
             step = steps.get(row)
             consistent, steady = (
                 self._consistent(row, step, clearing) if step is not None else (True, True)

@@ -8,7 +8,7 @@ import pytest
 from kf_clients.sim.scenarios.paper import PAPER_GEOMETRY_MM
 from kf_service.core.array_judge import GeometrySettings
 from kf_service.core.covered import StepEstimate, StillAnchor, fuse, inv3, reconstruction_gain
-from kf_service.core.geometry import rigid_fit_masked
+from kf_service.core.geometry import RigidFitter
 
 
 def others_of(row: int, n: int = 4) -> np.ndarray:
@@ -30,7 +30,7 @@ def test_reconstruction_gain_predicts_the_rigid_fits_error(row: int) -> None:
     errors = []
     for _ in range(4000):
         noisy = truth + rng.normal(scale=sigma, size=truth.shape)
-        fit = rigid_fit_masked(PAPER_GEOMETRY_MM, noisy, others)
+        fit = RigidFitter(PAPER_GEOMETRY_MM).fit(noisy, others)
         assert fit is not None
         errors.append(fit.rotation @ PAPER_GEOMETRY_MM[row] + fit.translation_mm - truth[row])
     measured = np.cov(np.array(errors).T) / sigma**2

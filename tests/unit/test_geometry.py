@@ -1,4 +1,4 @@
-"""Rigid fit, leave-one-out, reconstruction and the deletion test (service/core/geometry)."""
+"""Rigid fit, reconstruction and the deletion test (service/core/geometry, qcp)."""
 
 from __future__ import annotations
 
@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 
 from kf_clients.sim.scenarios.paper import PAPER_GEOMETRY_MM
-from kf_service.core import geometry
+from kf_service.core import geometry, qcp
 from kf_service.core.geometry import (
     SMALL_FIT_ROWS,
     DeletionTest,
     RigidFit,
     RigidFitter,
-    leave_one_out_residuals,
     map_geometry,
-    rigid_fit,
 )
+
+from .numpy_references import deletion_statistics, leave_one_out_residuals, svd_fit
 
 PAPER = np.array(
     [
@@ -26,6 +26,11 @@ PAPER = np.array(
     ]
 )
 GEOMETRY = PAPER - PAPER.mean(axis=0)
+
+
+def rigid_fit(g: np.ndarray, p: np.ndarray) -> RigidFit | None:
+    """The production fit of ``p`` (M, 3) to the geometry ``g`` (M, 3), every row."""
+    return RigidFitter(g).fit(p, np.ones(len(g), dtype=bool))
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -95,16 +100,23 @@ def test_fitter_matches_the_plain_fit_on_every_subset() -> None:
 
 
 def test_leave_one_out_gives_the_full_shift_of_the_moved_fiducial() -> None:
+    # What the deletion test linearises: refitting without the shifted fiducial gives
+    # its whole shift back.
     rng = np.random.default_rng(3)
     rotation = random_rotation(rng)
     points = GEOMETRY @ rotation.T + 10.0
     shift = np.array([0.4, -0.3, 0.2])
     points[2] += shift
-    loo = leave_one_out_residuals(GEOMETRY, points, np.ones(4, dtype=bool))
+    loo = leave_one_out_residuals(GEOMETRY, points)
     np.testing.assert_allclose(loo[2], shift, atol=1e-9)
     # Clean fiducials see a residual too (the fit of the others includes the shifted
     # one), which is why naming needs the deletion test, not the largest residual.
     assert np.linalg.norm(loo[0]) > 0.05
+    # The fitter's fit of the others, placing the left-out row, gives the same.
+    fitter = RigidFitter(GEOMETRY)
+    fit = fitter.fit(points, np.arange(4) != 2)
+    assert fit is not None
+    np.testing.assert_allclose(points[2] - fit.place(GEOMETRY[2]), loo[2], atol=1e-12)
 
 
 def test_deletion_test_names_an_in_plane_shift_and_ties_along_the_normal() -> None:
@@ -116,15 +128,16 @@ def test_deletion_test_names_an_in_plane_shift_and_ties_along_the_normal() -> No
         fit = rigid_fit(GEOMETRY, points)
         assert fit is not None
         residual = (points - map_geometry(fit, GEOMETRY)) @ fit.rotation
-        d, shift = test.statistics(residual)
-        assert d.tolist() == test.statistic_rows([(x, y, z) for x, y, z in residual.tolist()])
+        d, shift = deletion_statistics(test, residual)
+        rows = test.statistic_rows([(x, y, z) for x, y, z in residual.tolist()])
+        np.testing.assert_allclose(rows, d, rtol=1e-12, atol=1e-15)
         assert int(np.argmax(d)) == row
         np.testing.assert_allclose(shift[row], [0.3, 0.2, 0.0], atol=2e-3)
     points = GEOMETRY.copy()
     points[1] += np.array([0.0, 0.0, 0.5])  # along the normal of the coplanar array
     fit = rigid_fit(GEOMETRY, points)
     assert fit is not None
-    d, _ = test.statistics((points - map_geometry(fit, GEOMETRY)) @ fit.rotation)
+    d, _ = deletion_statistics(test, (points - map_geometry(fit, GEOMETRY)) @ fit.rotation)
     # Only one out-of-plane number is checked by a 4-point planar fit: every hypothesis
     # explains it equally well, so geometry cannot name this fiducial. Fiducial 1 keeps
     # only 0.5 % of such a shift and is treated as blind there (BLIND_RTOL).
@@ -137,17 +150,6 @@ def test_deletion_test_names_an_in_plane_shift_and_ties_along_the_normal() -> No
 
 #: Agreement asked of the fast path with the SVD, on every result (mm or unitless).
 AGREE = 1e-10
-
-
-def svd_fit(g: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """The reference Kabsch fit by SVD, written out here: (R, t, residual, FRE)."""
-    g_mean, p_mean = g.mean(axis=0), p.mean(axis=0)
-    u, _, vt = np.linalg.svd((g - g_mean).T @ (p - p_mean))
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
-    rotation = vt.T @ d @ u.T
-    translation = p_mean - rotation @ g_mean
-    residual = p - (g @ rotation.T + translation)
-    return rotation, translation, residual, float(np.sqrt((residual**2).sum() / len(g)))
 
 
 def assert_agrees(fit: RigidFit | None, g: np.ndarray, p: np.ndarray) -> None:
@@ -163,9 +165,13 @@ def assert_agrees(fit: RigidFit | None, g: np.ndarray, p: np.ndarray) -> None:
 
 
 def small_fit(g: np.ndarray, p: np.ndarray) -> RigidFit | None:
-    """``_fit_small`` alone: None where it declines and the SVD would answer."""
+    """``qcp.fit_small`` alone: None where it declines and the SVD would answer."""
     g_mean = g.mean(axis=0)
-    return geometry._fit_small(geometry._SmallGeometry.of(g - g_mean, g_mean), p.tolist())
+    small = qcp.fit_small(qcp.SmallGeometry.of(g - g_mean, g_mean), p.tolist())
+    if small is None:
+        return None
+    table, fre = small
+    return RigidFit(table[:3], table[3], fre, table[4:])
 
 
 def random_case(rng: np.random.Generator, g: np.ndarray) -> np.ndarray:

@@ -11,10 +11,19 @@ from kf_service.core.occlusion import (
     OcclusionLatch,
     StepTest,
     WindowMean,
-    nis_gate,
+    gate_rows,
 )
 
+from . import numpy_references as reference
+
 FloatArray = NDArray[np.float64]
+
+
+def nis_gate(nis: FloatArray, gate: float, over_run: NDArray[np.int64], limit: int) -> FloatArray:
+    """``gate_rows`` on arrays, checked against the numpy reference on every call."""
+    rows = gate_rows(nis.tolist(), gate, over_run.tolist(), limit)
+    assert rows == reference.nis_gate(nis, gate, over_run, limit).tolist()
+    return np.array(rows)
 
 
 def test_gate_rejects_one_spiking_fiducial() -> None:
@@ -46,17 +55,30 @@ def test_gate_gives_up_on_a_fiducial_after_max_consecutive_frames_over() -> None
     assert not nis_gate(nis, 30.0, np.array([0, 7, 0, 0]), 2).any()
 
 
+def test_gate_is_its_numpy_reference_on_random_frames() -> None:
+    rng = np.random.default_rng(9)
+    for _ in range(2000):
+        n = int(rng.integers(1, 7))
+        nis = rng.choice([0.5, 10.0, 29.0, 31.0, 400.0, np.nan, np.inf], size=n)
+        runs = rng.integers(0, 4, size=n)
+        assert gate_rows(nis.tolist(), 30.0, runs.tolist(), 2) == (
+            reference.nis_gate(nis, 30.0, runs, 2).tolist()
+        )
+
+
+def window_mean(w: WindowMean) -> FloatArray:
+    return np.array(w.mean_rows())
+
+
 def test_window_mean_skips_missing_rows_and_forgets_old_frames() -> None:
     w = WindowMean(2, 3)
     for k in range(5):
-        frame = np.array([[float(k)] * 3, [np.nan] * 3 if k == 4 else [1.0] * 3])
-        w.push(frame)
-    np.testing.assert_allclose(w.mean()[0], [3.0] * 3)  # frames 2, 3, 4
-    assert w.count.tolist() == [3.0, 2.0]
-    assert w.mean().tolist() == [list(row) for row in w.mean_rows()]
+        frame = [[float(k)] * 3, [np.nan] * 3 if k == 4 else [1.0] * 3]
+        w.push_rows(frame)
+    np.testing.assert_allclose(window_mean(w)[0], [3.0] * 3)  # frames 2, 3, 4
     assert w.count_rows == [3.0, 2.0]
     w.clear(np.array([True, False]))
-    assert np.isnan(w.mean()[0]).all()
+    assert np.isnan(window_mean(w)[0]).all()
 
 
 def test_window_mean_of_an_emptied_row_divides_by_zero_as_numpy_does() -> None:
@@ -64,10 +86,26 @@ def test_window_mean_of_an_emptied_row_divides_by_zero_as_numpy_does() -> None:
     # a rounding residue: its mean over no frame is ±inf, as numpy's division gives.
     w = WindowMean(1, 2)
     for row in ([0.1, 0.0, -0.1], [0.2, 0.0, -0.2], [np.nan] * 3, [np.nan] * 3):
-        w.push(np.array([row]))
-    x, y, z = w.mean()[0]
+        w.push_rows([row])
+    x, y, z = window_mean(w)[0]
     assert w.count_rows == [0.0]
     assert np.isnan(y) and np.isinf(x) and np.isinf(z) and x == -z
+
+
+def test_window_mean_is_its_numpy_reference() -> None:
+    rng = np.random.default_rng(12)
+    w, ref = WindowMean(4, 7), reference.WindowMean(4, 7)
+    for k in range(3000):
+        frame = rng.normal(size=(4, 3)) * 10.0 ** rng.uniform(-3, 2)
+        frame[rng.random(4) < 0.2] = np.nan
+        w.push_rows(frame.tolist())
+        ref.push(frame)
+        if k % 97 == 0:
+            rows = rng.random(4) < 0.3
+            w.clear(rows)
+            ref.clear(rows)
+        assert w.count_rows == ref.count.tolist()
+        np.testing.assert_allclose(window_mean(w), ref.mean(), rtol=1e-12, atol=1e-12)
 
 
 R_PAPER = np.array([0.0225, 0.0225, 0.0441])  # the paper's noise, mm² per axis
@@ -89,8 +127,7 @@ def _still_stream(
         if step_from is not None and step_mm is not None and k >= step_from:
             z[1] += step_mm
         test.push(z, zero, zero, zero + 1e-6)
-        out[k] = test.statistic(0.005)
-        assert np.array_equal(out[k], test.statistic_rows(0.005), equal_nan=True)
+        out[k] = test.statistic_rows(0.005)
     return out
 
 
@@ -131,7 +168,7 @@ def _after_shifts(shifts_mm: FloatArray, seed: int = 7) -> FloatArray:
         if k >= 40:
             z += shifts_mm
         test.push(z, zero, zero, zero + 1e-6)
-    return test.statistic(0.005)
+    return np.array(test.statistic_rows(0.005))
 
 
 def test_a_moving_array_makes_the_test_abstain() -> None:
@@ -165,11 +202,42 @@ def test_step_test_sees_a_step_on_one_fiducial_and_not_a_common_drift() -> None:
             z[2] += np.array([0.0, 0.4, 0.0])
         # The filter's output: here simply the truth (a perfect still filter).
         test.push(z, truth, zero + np.array([0.01 * 200, 0, 0]), std)
-        stats.append(test.statistic(1 / 200))
+        stats.append(test.statistic_rows(1 / 200))
     stats_arr = np.array(stats)
     assert np.nanmax(stats_arr[21:30]) < 20
     assert stats_arr[49, 2] > 60
     assert np.delete(stats_arr[49], 2).max() < 20
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_step_statistic_is_its_numpy_reference(seed: int) -> None:
+    # Filters that lag and follow, unseen rows, a step on one fiducial, a drift of all,
+    # moving-array frames (abstentions) and forgotten rows.
+    rng = np.random.default_rng(seed)
+    test, ref = StepTest(4, 20, R_PAPER), reference.StepTest(4, 20, R_PAPER)
+    compared = abstained = 0
+    for k in range(1500):
+        truth = np.zeros((4, 3)) + 0.002 * k * np.array([1.0, 0.0, 0.0])
+        if 600 <= k < 700:
+            truth = truth + 0.05 * (k - 600)  # the array moves
+        z = truth + rng.normal(size=(4, 3)) * np.sqrt(R_PAPER)
+        if k >= 300:
+            z[1] += np.array([0.0, 0.3, 0.1])
+        z[rng.random(4) < 0.1] = np.nan
+        position = truth + rng.normal(size=(4, 3)) * 0.02
+        velocity = rng.normal(size=(4, 3)) * 0.5
+        std = np.full((4, 3), 0.03) * (1.0 + rng.random((4, 3)))
+        test.push(z, position, velocity, std)
+        ref.push(z, position, velocity, std)
+        if k % 211 == 0:
+            rows = rng.random(4) < 0.3
+            test.clear(rows)
+            ref.clear(rows)
+        got, want = np.array(test.statistic_rows(0.005)), ref.statistic(0.005)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+        compared += int(np.isfinite(want).any())
+        abstained += int(np.isnan(want).all())
+    assert compared > 500 and abstained > 50  # both branches were compared
 
 
 def test_latch_raises_after_confirm_frames_and_clears_after_quiet_frames() -> None:
