@@ -69,6 +69,15 @@ def metric(url: str, name: str) -> float:
     return total
 
 
+def measured_shed(url: str, n_arrays: int) -> float:
+    """Frames shed of the measured arrays (bench/a0 …), not of a flood beside them."""
+    series = 'kf_stream_frames_shed_total{{array="a{}",tracker="bench"}}'
+    wanted = {series.format(k) for k in range(n_arrays)}
+    text = urllib.request.urlopen(url, timeout=5).read().decode()
+    return sum(float(line.split()[-1]) for line in text.splitlines()
+               if line.rsplit(" ", 1)[0] in wanted)  # fmt: skip
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=5.0, help="seconds per run")
@@ -105,17 +114,18 @@ def main() -> int:
     ]
     print(f"# {args.repeats} × {args.duration:g} s per target and condition; 200 fps, 4 fiducials")
     print("\n| condition | arrays | target | p50 age ms | p99 age ms | lost | shed"
-          " | overload raised |")  # fmt: skip
+          " (of the measured arrays) | overload raised |")  # fmt: skip
     print("|---|---:|---|---:|---:|---:|---:|---:|")
     try:
         for name, n_arrays, load in conditions:
             for target in (service, relay):
                 runs: list[Run] = []
-                shed = raised = 0.0
+                shed = own = raised = 0.0
                 for _ in range(args.repeats):
                     extra = (target.endpoint,) if load and load[0] != "busy" else ()
                     before = (metric(metrics_url, "kf_frames_shed_total"),
-                              metric(metrics_url, 'kf_alerts_total{kind="overload"}'))  # fmt: skip
+                              metric(metrics_url, 'kf_alerts_total{kind="overload"}'),
+                              measured_shed(metrics_url, n_arrays))  # fmt: skip
                     with side_load(*load, *extra) if load else _nothing():
                         runs.append(drive(target, n_arrays, 200.0, args.duration, False))
                     if target is service:
@@ -127,7 +137,7 @@ def main() -> int:
                 p99 = statistics.median(r.percentile(0.99) for r in runs)
                 lost = sum(r.sent - r.received for r in runs)
                 sent = sum(r.sent for r in runs)
-                shed_text = f"{shed:.0f}" if target is service else "—"
+                shed_text = f"{shed:.0f} ({own:.0f})" if target is service else "—"
                 raised_text = f"{raised:.0f}" if target is service else "—"
                 print(f"| {name} | {n_arrays} | {target.name} | {p50 * 1e3:.1f} | "
                       f"{p99 * 1e3:.1f} | {lost} of {sent} | {shed_text} "

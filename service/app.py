@@ -25,6 +25,7 @@ from collections import Counter
 from collections.abc import Callable
 from functools import partial
 
+from .acceptance import MAX_FRAME_RATE_HZ
 from .config import LoadedConfig
 from .frames import FramePath
 from .ingest import Ingest
@@ -93,6 +94,7 @@ class Service:
                 round(config.limits.forget_after_s * 1e9),
                 clock,
                 owns=owns,
+                min_interval_ns=round(1e9 / MAX_FRAME_RATE_HZ),
             ),
             ToolIntake(
                 self.prefix,

@@ -37,9 +37,10 @@ DEFAULT_WAIT_BEFORE_DROP_US = 50
 #: short wait above then only ever drops for a link that is really full.
 DEFAULT_REAL_TIME_BATCHES = 16
 #: Reconnection after a link is lost: first retry after 200 ms, growing by 1.25 per
-#: attempt up to 1 s (a router back after a 1 s outage is found within ~0.2 s).
-DEFAULT_RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 1.25}
-
+#: attempt up to 400 ms, so that a router back after any outage is found within 0.4 s
+#: (with a 1 s ceiling a router back after 3 s was found 0.8 s late: docs/benchmarks.md).
+#: An attempt at a dead router costs a refused TCP connection.
+DEFAULT_RETRY = {"period_init_ms": 200, "period_max_ms": 400, "period_increase_factor": 1.25}
 
 @dataclass(frozen=True)
 class BusSettings:

@@ -8,6 +8,12 @@ streams that have a frame, one at a time, in the order they got one (``take``), 
 array that floods replaces only its own frames and never delays another's by more than
 one frame of each.
 
+A stream is taken at most once every ``min_interval_ns`` (the contract's fastest frame
+rate, 1000 fps): a frame that comes sooner after the last one taken waits in its inbox,
+parked, where a newer one still replaces it. So an array that floods sheds its own
+frames and costs the worker no more than an array at 1000 fps; the others wait for it
+no longer than for such an array.
+
 The table of inboxes is bounded (``max_streams``): a new stream takes the place of the
 one silent longest if that one has been silent ``forget_after_ns``; the worker is told
 (``evictions``) so that it drops the stream's state too. Inboxes are kept in order of
@@ -19,6 +25,7 @@ its own short lock.
 
 from __future__ import annotations
 
+import heapq
 import threading
 import time
 from collections import OrderedDict, deque
@@ -49,6 +56,8 @@ class Inbox:
         "evicted",
         "key",
         "last_arrival_ns",
+        "not_before_ns",
+        "parked",
         "payload",
         "queued",
         "shed_waiting",
@@ -70,6 +79,10 @@ class Inbox:
         self.shed_waiting = 0
         #: In the ready queue.
         self.queued = False
+        #: Not to be taken before this (monotonic ns): the stream's rate cap.
+        self.not_before_ns = 0
+        #: Its frame waits for ``not_before_ns`` among the parked ones.
+        self.parked = False
         #: Taken out of the table to make room; the worker drops its stream.
         self.evicted = False
         #: The worker's state of this stream (None until its first accepted frame).
@@ -100,6 +113,7 @@ class Ingest:
         clock: monotonic ns (injected so that unit tests need not sleep).
         owns: whether a (tracker, array) is this instance's (its shard); frames of the
             other shards' streams are ignored, not counted.
+        min_interval_ns: a stream is taken at most this often, ns (0: no cap).
     """
 
     def __init__(
@@ -112,6 +126,7 @@ class Ingest:
         forget_after_ns: int,
         clock: Callable[[], int] = time.monotonic_ns,
         owns: Callable[[str, str], bool] | None = None,
+        min_interval_ns: int = 0,
     ) -> None:
         self._prefix = prefix
         self._new_counts = new_counts
@@ -125,6 +140,10 @@ class Ingest:
         self._inboxes: OrderedDict[str, Inbox] = OrderedDict()
         self._ready: deque[Inbox] = deque()
         self._evicted: list[Inbox] = []
+        self._min_interval_ns = min_interval_ns
+        #: (not before, order, inbox) of the parked inboxes, soonest first.
+        self._parked: list[tuple[int, int, Inbox]] = []
+        self._parked_order = 0
         self._owns = owns
         #: Keys of other shards' streams seen (bounded: cleared when full).
         self._foreign: set[str] = set()
@@ -154,7 +173,15 @@ class Ingest:
                     inbox.shed_waiting += 1
                     inbox.counts.shed_replaced += 1
                 inbox.payload, inbox.arrival_ns = payload, arrival_ns
-                if not inbox.queued:
+                if inbox.queued or inbox.parked:
+                    pass  # it waits already: the newer frame has its place
+                elif arrival_ns < inbox.not_before_ns:  # faster than the cap: it waits
+                    inbox.parked = True
+                    self._parked_order += 1
+                    entry = (inbox.not_before_ns, self._parked_order, inbox)
+                    heapq.heappush(self._parked, entry)
+                    self._wake.notify()  # the worker's wait ends in time for it
+                else:
                     inbox.queued = True
                     self._ready.append(inbox)
                     self._wake.notify()
@@ -222,8 +249,13 @@ class Ingest:
     def take(self, timeout_s: float) -> Taken | None:
         """The next stream's waiting frame, waiting up to ``timeout_s`` for one."""
         with self._lock:
+            self._unpark(self._clock())
             if not self._ready and timeout_s > 0:
+                if self._parked:  # wake in time for the first parked frame
+                    due_s = (self._parked[0][0] - self._clock()) * 1e-9
+                    timeout_s = min(timeout_s, max(due_s, 0.0))
                 self._wake.wait(timeout_s)
+                self._unpark(self._clock())
             while self._ready:
                 inbox = self._ready.popleft()
                 inbox.queued = False
@@ -231,8 +263,19 @@ class Ingest:
                 if payload is None:  # evicted meanwhile
                     continue
                 shed, inbox.shed_waiting, inbox.payload = inbox.shed_waiting, 0, None
+                inbox.not_before_ns = self._clock() + self._min_interval_ns
                 return Taken(inbox, payload, inbox.arrival_ns, shed)
         return None
+
+    def _unpark(self, now_ns: int) -> None:
+        """Queue the parked inboxes whose time has come (under the lock)."""
+        parked = self._parked
+        while parked and parked[0][0] <= now_ns:
+            _, _, inbox = heapq.heappop(parked)
+            inbox.parked = False
+            if inbox.payload is not None and not inbox.queued:
+                inbox.queued = True
+                self._ready.append(inbox)
 
     def clear(self) -> list[Inbox]:
         """Empty the table (this instance stopped serving its shard); the inboxes it held.
@@ -243,6 +286,7 @@ class Ingest:
             inboxes = list(self._inboxes.values())
             self._inboxes.clear()
             self._ready.clear()
+            self._parked.clear()
             for inbox in inboxes:
                 if inbox.payload is not None:
                     inbox.counts.shed_replaced += 1

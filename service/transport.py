@@ -97,6 +97,10 @@ def zenoh_config(settings: BusSettings) -> zenoh.Config:
         ):  # fmt: skip
             if value is not None:
                 _insert(config, key, value)
+        if _mode(config) == "router":
+            # A router does not wait for scouting results before it serves (Zenoh's
+            # default delay, 500 ms, is for peers looking for each other).
+            _insert(config, "scouting/delay", 0)
         if not from_file:
             _insert(
                 config,

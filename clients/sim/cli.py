@@ -69,7 +69,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--arrays", type=int, default=1, metavar="N", help="arrays array0..N-1, seeds seed+i"
     )
     parser.add_argument(
-        "--rate", type=positive_float, default=200.0, metavar="FPS", help="default: 200"
+        "--rate",
+        type=positive_float,
+        default=None,
+        metavar="FPS",
+        help="frames per second (default: the scenario's own: 200, fast 120, drift 70)",
     )
     parser.add_argument(
         "--duration",
@@ -131,26 +135,29 @@ def build_scenarios(
     *,
     arrays: int,
     seed: int,
-    rate_hz: float,
+    rate_hz: float | None,
     duration_s: float | None,
     noise_std_mm: Sequence[float] | None,
 ) -> list[Scenario]:
     """One scenario per array, array ``i`` drawn with seed ``seed + i``.
 
-    Options are passed only when given, so each scenario keeps its own defaults; a
-    generator that counts frames (``n_frames``, the paper's) gets the duration as
-    ``round(duration_s · rate_hz)`` frames.
+    Options are passed only when given, so each scenario keeps its own defaults (its
+    frame rate among them); a generator that counts frames (``n_frames``, the paper's)
+    gets the duration as ``round(duration_s · rate)`` frames.
     """
     generate = generator(name)
     accepted = inspect.signature(generate).parameters
-    options: dict[str, object] = {"rate_hz": rate_hz}
+    options: dict[str, object] = {}
+    if rate_hz is not None:
+        options["rate_hz"] = rate_hz
+    rate = rate_hz if rate_hz is not None else float(accepted["rate_hz"].default)
     if noise_std_mm is not None:
         options["noise_std_mm"] = tuple(noise_std_mm)
     if duration_s is not None:
         if "duration_s" in accepted:
             options["duration_s"] = duration_s
         else:
-            options["n_frames"] = max(1, round(duration_s * rate_hz))
+            options["n_frames"] = max(1, round(duration_s * rate))
     return [generate(seed=seed + i, **options) for i in range(arrays)]
 
 
@@ -204,7 +211,7 @@ def simulate(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
     unanswered = "" if lockstep is None else f"; in lockstep, unanswered {lockstep.unanswered}"
     print(
         f"kf-sim: {how}: {args.scenario} on {args.prefix}/raw/{args.tracker}/*: frames sent"
-        f" per array: {per_array}{truth}; {rate_line(report, args.rate, args.speed)}"
+        f" per array: {per_array}{truth}; {rate_line(report, scenarios[0].rate_hz, args.speed)}"
         f"{unanswered}",
         file=sys.stderr,
     )

@@ -362,17 +362,17 @@ def stream(bus: Bus, args: argparse.Namespace, stop: Callable[[], bool]) -> int:
     publishers = scenario_publishers(bus, args.prefix, args.tracker, ["array0"], truth=True)
     print(
         f"kf-sim demo: streaming the paper's dataset ({scenario.n_frames} frames at"
-        f" {args.rate:g} fps, seed {args.seed}) on"
+        f" {scenario.rate_hz:g} fps, seed {args.seed}) on"
         f" {stream_key(args.prefix, 'raw', args.tracker, 'array0')}",
         flush=True,
     )
-    live = LiveLine(scenario, collector, args.rate)
+    live = LiveLine(scenario, collector, scenario.rate_hz)
     messages = scenario_messages([scenario], time.time_ns(), truth=True)
     report = pace(messages, publishers, speed=args.speed, should_stop=stop, on_sent=live.on_sent)
     sent = report.sent.get(0, 0)
     wait_for_backlog(collector, sent)
     collector.decode_new()
-    live.print_line(round(report.last_offset_s * args.rate) + 1 if sent else 0)
+    live.print_line(round(report.last_offset_s * scenario.rate_hz) + 1 if sent else 0)
     early = " (stopped early by signal)" if report.stopped else ""
     print(f"\nkf-sim demo: {sent} frames sent, {collector.received} filtered frames back{early}")
     for alert in collector.alerts:

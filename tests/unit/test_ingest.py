@@ -197,3 +197,26 @@ def test_another_shards_streams_are_ignored_and_not_counted() -> None:
     ingest.offer("kf/raw/cam/mine", raw(3))
     ingest.refuse("kf/raw/cam/mine", "malformed", "too big")
     assert ingest.inboxes()[0].counts.received == 3 and not refusals.seen
+
+
+def test_a_stream_is_taken_at_most_once_per_interval_and_the_newest_waits() -> None:
+    clock, refusals = Clock(), Refusals()
+    unassigned = StreamCounts()
+    ingest = Ingest("kf", StreamCounts, unassigned, refusals, 8, 10**9, clock,
+                    min_interval_ns=1_000_000)  # fmt: skip
+    ingest.offer("kf/raw/cam/flood", raw(0))
+    first = ingest.take(0.0)
+    assert first is not None and first.shed == 0
+    for seq in range(1, 50):  # 49 frames within the next 0.49 ms
+        clock.now_ns += 10_000
+        ingest.offer("kf/raw/cam/flood", raw(seq))
+    ingest.offer("kf/raw/cam/quiet", raw(0))
+    quiet = ingest.take(0.0)  # the other stream is not held up by the flood's cap
+    assert quiet is not None and quiet.inbox.array == "quiet"
+    assert ingest.take(0.0) is None  # the flood waits for its interval
+    clock.now_ns = first.arrival_ns + 1_000_000
+    second = ingest.take(0.0)
+    assert second is not None and RAW_DECODER.decode(second.payload).seq == 49
+    assert second.shed == 48  # the newest waited; the 48 before it were overtaken
+    flood = second.inbox.counts
+    assert flood.received == 50 == 2 + flood.shed

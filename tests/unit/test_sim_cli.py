@@ -12,7 +12,13 @@ from kf_clients.sim.scenarios import paper
 
 def test_defaults_are_the_papers_stream() -> None:
     args = build_parser().parse_args([])
-    assert (args.scenario, args.tracker, args.arrays, args.rate) == ("paper", "sim", 1, 200.0)
+    assert (args.scenario, args.tracker, args.arrays, args.rate) == ("paper", "sim", 1, None)
+    # No --rate: each scenario keeps its own (the paper's 200 fps, fast's 120, drift's 70).
+    for name, rate in (("paper", 200.0), ("fast", 120.0), ("drift", 70.0)):
+        [scenario] = build_scenarios(
+            name, arrays=1, seed=0, rate_hz=None, duration_s=1.0, noise_std_mm=None
+        )
+        assert scenario.rate_hz == rate and scenario.n_frames == round(rate)
     assert (args.speed, args.seed, args.prefix, args.truth) == (1.0, 0, "kf", False)
     assert args.duration is None and args.noise_mm is None
     assert args.connect == [] and args.listen == [] and args.mode is None
