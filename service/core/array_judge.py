@@ -158,8 +158,11 @@ class ArrayJudge:
         anchored, covered = rebuilder.covered(
             frame, fit, trusted, latched_rows, newly_latched, detector.clear_window
         )
-        occluded, shift, restart = detector.clearing(
-            frame, fit, seen, levels, latched_rows, anchored
+        # Nothing latched (the usual frame): nothing occluded, no shift, no restart.
+        occluded, shift, restart = (
+            detector.clearing(frame, fit, seen, levels, latched_rows, anchored)
+            if latched_rows
+            else detector.nothing
         )
         position, velocity, std, status, pose = rebuilder.rebuild(
             frame, fit, trusted_rows, trusted, seen, covered

@@ -64,6 +64,8 @@ class OcclusionDetector:
         # consumer can change the next frame's): nothing occluded, no shift, no restart.
         self._none = read_only(np.zeros(n, dtype=bool))
         self._no_shift = read_only(np.full(n, np.nan))
+        #: ``clearing``'s answer while nothing is latched.
+        self.nothing = (self._none, self._no_shift, self._none)
         self._unseen_rows = [[math.nan] * 3 for _ in range(n)]
 
     def drop(self, rows: BoolArray) -> None:
@@ -99,7 +101,7 @@ class OcclusionDetector:
     def look(self, frame: FrameInputs, levels: list[float] | None) -> bool:
         """While no fiducial is latched, feed this frame's candidate to the latch; True
         if it latched one now (the clearing window then starts afresh)."""
-        if self.latch.latched.any():
+        if any(self.latch.latched.tolist()):
             return False
         candidate, level, by_geometry = self._candidate(frame, levels)
         if not self.latch.update_raise(candidate, level, by_geometry):
@@ -125,7 +127,7 @@ class OcclusionDetector:
         (NaN where not occluded) and the rows whose cover just came off (N,): their
         filters spent the cover following the shifted point and must restart.
         """
-        occluded, shift, restart = self._none, self._no_shift, self._none
+        occluded, shift, restart = self.nothing
         if not latched_rows:
             return occluded, shift, restart
         if fit is not None:

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from .cache import FilterCache, StartPath
 from .fused import WIDTH, Blocks, FusedStep
-from .groups import CovarianceGroups
+from .groups import UNINITIALISED, CovarianceGroups
 from .noise import ProcessNoise, transition_block
 from .steps import Prior, Proposal, StepResult, general_step, group_products, product
 
@@ -95,7 +95,8 @@ class FilterBank:
     @property
     def initialised(self) -> BoolArray:
         """Rows whose filter holds a state, shape (N,)."""
-        return self.groups.live
+        mask: BoolArray = self.groups.group != UNINITIALISED
+        return mask
 
     def reset(self, rows: BoolArray | IntArray | slice) -> None:
         """Forget the filters of ``rows``; they restart at their next measurement."""
@@ -230,17 +231,35 @@ class FilterBank:
         columns, which every step overwrites before reading; the start path may gain
         the step, the same for every bank that reaches it.)
         """
-        # The group test first: cheaper than the sum, for a bank of several groups.
-        # Any non-finite coordinate (not seen) makes the sum non-finite. (Checked
-        # before the product: inf × 0 in it would be NaN.)
-        if not self._single_product() or not math.isfinite(z_mm.sum()):
+        # Any non-finite coordinate (not seen) makes the sum non-finite. (Checked before
+        # the product: inf × 0 in it would be NaN.)
+        if not math.isfinite(z_mm.sum()):
             return None
-        return self._proposal(z_mm, dt_s)
+        return self.propose_finite(z_mm, dt_s)
 
     def propose_finite(self, z_mm: FloatArray, dt_s: float) -> Proposal | None:
         """``propose`` for ``z_mm`` that the caller knows is finite throughout (several
         banks on one frame check it once)."""
-        return self._proposal(z_mm, dt_s) if self._single_product() else None
+        groups = self.groups
+        frozen = groups.steady
+        # One product: the gain is frozen, or every filter is in one covariance group
+        # that has joined its path (or has none).
+        if frozen is None and not (
+            groups.all_live and len(groups.sources) == 1 and not groups.sources[0].pending
+        ):
+            return None
+        if z_mm.shape != self._z_shape:
+            raise ValueError(f"z_mm must have shape ({self.n}, 3), got {z_mm.shape}")
+        if dt_s == self._dt_ref:
+            w = self._w
+        elif self.is_jitter(dt_s):
+            # A(dt) = A(dt_ref) · A(dt − dt_ref): the state alone moves by the small
+            # difference first (in a copy), and the product moves it by the reference.
+            w = self._advanced(self._cache.jitter_block(dt_s - self._dt_ref))
+        else:
+            return None
+        fused = frozen if frozen is not None else self._next_step(0)
+        return product(w, z_mm, fused, frozen is not None, self._all_true, self._all_false)
 
     def take(self, proposal: Proposal) -> StepResult:
         """Take the step ``propose`` computed on this frame, and return its result."""
@@ -248,8 +267,9 @@ class FilterBank:
         self._w = proposal.buffer
         if not proposal.frozen:
             fused = proposal.fused
-            self.groups.pg = fused.p_next[None]
-            self._took(0, fused)
+            groups = self.groups
+            groups.pg = fused.p_next[None]
+            groups.took(0, fused, self.r_mm2, self._blocks[self._dt_ref])
         return proposal.result
 
     def is_jitter(self, dt_s: float) -> bool:
@@ -268,30 +288,6 @@ class FilterBank:
         return self._dt_ref
 
     # -- one covariance for every filter: the step is a single product ----------------
-
-    def _single_product(self) -> bool:
-        """Whether this frame's step can be one product: the gain is frozen, or every
-        filter is in one covariance group that has joined its path (or has none)."""
-        groups = self.groups
-        return groups.steady is not None or (
-            groups.all_live and len(groups.sources) == 1 and not groups.sources[0].pending
-        )
-
-    def _proposal(self, z_mm: FloatArray, dt_s: float) -> Proposal | None:
-        """``propose`` once ``_single_product`` holds and ``z_mm`` is finite."""
-        if z_mm.shape != self._z_shape:
-            raise ValueError(f"z_mm must have shape ({self.n}, 3), got {z_mm.shape}")
-        frozen = self.groups.steady
-        if dt_s == self._dt_ref:
-            w = self._w
-        elif self.is_jitter(dt_s):
-            # A(dt) = A(dt_ref) · A(dt − dt_ref): the state alone moves by the small
-            # difference first (in a copy), and the product moves it by the reference.
-            w = self._advanced(self._cache.jitter_block(dt_s - self._dt_ref))
-        else:
-            return None
-        fused = frozen if frozen is not None else self._next_step(0)
-        return product(w, z_mm, fused, frozen is not None, self._all_true, self._all_false)
 
     def _next_step(self, g: int) -> FusedStep:
         """Group ``g``'s fused step for this frame: frozen, replayed or built."""

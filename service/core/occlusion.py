@@ -86,7 +86,8 @@ class WindowMean:
         self._values = [[_ZERO3] * n for _ in range(window)]
         self._seen = [[0.0] * n for _ in range(window)]
         self._sum = [[0.0, 0.0, 0.0] for _ in range(n)]
-        self._count = [0.0] * n
+        #: Frames currently in each row's window, N of them (do not modify).
+        self.count_rows = [0.0] * n
         self._k = 0
 
     def push_rows(self, rows: list[list[float]]) -> None:
@@ -95,7 +96,7 @@ class WindowMean:
         old_values, old_seen = self._values[slot], self._seen[slot]
         values: list[Vector3] = []
         seen: list[float] = []
-        count = self._count
+        count = self.count_rows
         # Running sums: add the new frame, drop the one that falls out of the window.
         for i, (row, total, old) in enumerate(zip(rows, self._sum, old_values, strict=True)):
             x, y, z = row
@@ -120,13 +121,7 @@ class WindowMean:
                 values[i] = _ZERO3
                 seen[i] = 0.0
             self._sum[i] = [0.0, 0.0, 0.0]
-            self._count[i] = 0.0
-
-    @property
-    def count_rows(self) -> list[float]:
-        """Frames currently in each row's window, N of them (the window's own list: do
-        not modify)."""
-        return self._count
+            self.count_rows[i] = 0.0
 
     def mean_rows(self) -> list[Vector3]:
         """The window mean per row, N rows of three floats; NaN (or ±inf, as numpy
@@ -135,7 +130,7 @@ class WindowMean:
             (x / count, y / count, z / count)
             if count
             else (_divide_by_zero(x), _divide_by_zero(y), _divide_by_zero(z))
-            for (x, y, z), count in zip(self._sum, self._count, strict=True)
+            for (x, y, z), count in zip(self._sum, self.count_rows, strict=True)
         ]
 
 
@@ -320,7 +315,9 @@ class StepTest:
 
 def _second_largest(values: list[float]) -> float:
     """``np.sort(values)[-2]``: NaN counts as the largest, as numpy sorts it last."""
-    return sorted(values, key=lambda value: (math.isnan(value), value))[-2]
+    if True in map(math.isnan, values):  # a builtin over the list: no Python calls
+        return sorted(values, key=lambda value: (math.isnan(value), value))[-2]
+    return sorted(values)[-2]
 
 
 @dataclass(frozen=True)

@@ -104,11 +104,13 @@ class Reconstructor:
         ``COAST_TRUST_FRAMES``."""
         mature = self.settings.clear_window
         rows = tuple(
-            alive and not hit and age > mature and unseen <= COAST_TRUST_FRAMES
-            for alive, hit, age, unseen in zip(
-                live, latched, frame.age.tolist(), frame.unseen.tolist(), strict=True
-            )
-        )
+            [
+                alive and not hit and age > mature and unseen <= COAST_TRUST_FRAMES
+                for alive, hit, age, unseen in zip(
+                    live, latched, frame.age.tolist(), frame.unseen.tolist(), strict=True
+                )
+            ]
+        )  # a list first: each step of a generator would be a Python call
         # One mask per pattern (a few, frame after frame): it is published as the pose's
         # ``used``, so it must not change.
         mask = self._masks.get(rows)

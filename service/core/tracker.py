@@ -273,13 +273,12 @@ class ArrayTracker:
             ]
         elif any(self._coasted):
             self._coasted = [False] * n
-        output = self._output_bank()
         if usual or (rejected is self._no_rows and result.updated.all()):
             # Every filter live and updated: TRACKING throughout, nothing coasts.
             status = self._all_tracking
             self._last_used = [frame] * n
         else:
-            status = self._status_slow(output, result, rejected, frame)
+            status = self._status_slow(self._output_bank(), result, rejected, frame)
         if self._trust_now:
             # Re-acquired through the geometry: trusted from this frame on.
             mature = self.geometry.clear_window + 1 if self.geometry is not None else 0
@@ -303,7 +302,7 @@ class ArrayTracker:
                 dt_s,
                 result,
                 status,
-                output.initialised,
+                self._output_bank().initialised,
                 moving,
                 still_run,
                 np.array([frame - born for born in self._trust_born], dtype=np.int64),
@@ -311,7 +310,7 @@ class ArrayTracker:
                 measured_mm,
             )
         )
-        if verdict.restart.any():
+        if any(verdict.restart.tolist()):
             self.reset(verdict.restart)
         return TrackResult(
             position_mm=verdict.position_mm,
@@ -466,5 +465,10 @@ class ArrayTracker:
 
 
 def _within(nis: list[float], level: float) -> bool:
-    """Every NIS at most ``level`` (a NaN is not)."""
-    return all(value <= level for value in nis)
+    """Every NIS at most ``level`` (a NaN is not).
+
+    ``all(value <= level for value in nis)`` without a generator (each of its steps is a
+    Python call): the largest is at most ``level`` and the sum is not NaN (which it is
+    with any NaN, and with ``inf`` and ``-inf`` together, when the largest is over).
+    """
+    return max(nis, default=0.0) <= level and not math.isnan(sum(nis))
