@@ -12,9 +12,8 @@ import numpy as np
 
 from .config import ArrayConfig, FilterConfig, ServiceConfig
 from .core import FilterCache, PaperNoise, ProcessNoise, WhiteJerkNoise
-from .core.adaptive import SwitchSettings
-from .core.occlusion import LatchSettings
-from .core.tracker import ArrayTracker, GateSettings, GeometrySettings
+from .core.settings import GateSettings, GeometrySettings, LatchSettings, SwitchSettings
+from .core.tracker import ArrayTracker
 
 
 def process_noise(config: FilterConfig) -> ProcessNoise:

@@ -32,6 +32,7 @@ from .bus_settings import (
     DEFAULT_MULTICAST_SCOUTING,
     BusSettings,
 )
+from .core import settings as core  # the filter sections' defaults: the core's own
 from .core.geometry import is_collinear
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -81,52 +82,48 @@ class AdaptiveConfig(_Section):
     none). See ``docs/robustness.md`` for how they were tuned.
     """
 
-    moving_q_jerk_mm2_s5: PositiveFloat = 1e5
-    moving_p0_diag: PositiveVector3 = (1.0, 1e4, 1e6)
-    enter_nis: PositiveFloat = 6.0
-    smoothing: float = Field(0.3, gt=0, le=1)
-    still_speed_mm_s: PositiveFloat = 5.0
-    still_frames: int = Field(20, ge=1)
-    settle_frames: int = Field(60, ge=1)
-    lag_level: float = Field(0.4, gt=0, lt=1)
-    lag_smoothing: float = Field(0.1, gt=0, le=1)
-    fast_q_jerk_mm2_s5: PositiveFloat | None = 1e8
-    fast_enter_nis: PositiveFloat = 12.0
-    fast_exit_nis: PositiveFloat = 4.0
-    fast_warmup_frames: int = Field(1, ge=1)
-    coast_velocity_s: PositiveFloat = 0.5
-    coast_accel_s: PositiveFloat = 0.05
+    moving_q_jerk_mm2_s5: PositiveFloat = core.ModelSettings.moving_q_jerk_mm2_s5
+    moving_p0_diag: PositiveVector3 = core.ModelSettings.moving_p0_diag
+    enter_nis: PositiveFloat = core.SwitchSettings.enter_nis
+    smoothing: float = Field(core.SwitchSettings.smoothing, gt=0, le=1)
+    still_speed_mm_s: PositiveFloat = core.SwitchSettings.still_speed_mm_s
+    still_frames: int = Field(core.SwitchSettings.still_frames, ge=1)
+    settle_frames: int = Field(core.SwitchSettings.settle_frames, ge=1)
+    lag_level: float = Field(core.SwitchSettings.lag_level, gt=0, lt=1)
+    lag_smoothing: float = Field(core.SwitchSettings.lag_smoothing, gt=0, le=1)
+    fast_q_jerk_mm2_s5: PositiveFloat | None = core.ModelSettings.fast_q_jerk_mm2_s5
+    fast_enter_nis: PositiveFloat = core.SwitchSettings.fast_enter_nis
+    fast_exit_nis: PositiveFloat = core.SwitchSettings.fast_exit_nis
+    fast_warmup_frames: int = Field(core.SwitchSettings.fast_warmup_frames, ge=1)
+    coast_velocity_s: PositiveFloat = core.SwitchSettings.coast_velocity_s
+    coast_accel_s: PositiveFloat = core.SwitchSettings.coast_accel_s
 
 
 class GateConfig(_Section):
-    """The spike gate: a measurement with predicted NIS above ``nis_gate`` is rejected.
-
-    ``enabled: null`` (the default) means on for every model except ``paper``.
-    """
+    """The spike gate: a measurement with predicted NIS above ``nis_gate`` is rejected;
+    ``enabled: null`` (the default) means on for every model except ``paper``."""
 
     enabled: bool | None = None
-    nis_gate: PositiveFloat = 30.0
-    max_consecutive: int = Field(2, ge=1)
-    reacquire: bool = True
+    nis_gate: PositiveFloat = core.GateSettings.nis_gate
+    max_consecutive: int = Field(core.GateSettings.max_consecutive, ge=1)
+    reacquire: bool = core.GateSettings.reacquire
 
 
 class OcclusionConfig(_Section):
-    """Occlusion tests, pose and reconstruction for arrays with geometry (``arrays``).
-
+    """Occlusion tests, pose and reconstruction for arrays with geometry (``arrays``);
     ``enabled: null`` (the default) means on for every model except ``paper``. Levels are
-    χ²-like statistics (dimensionless), windows and counts are frames.
-    """
+    χ²-like statistics (dimensionless), windows and counts are frames."""
 
     enabled: bool | None = None
-    detect_window: int = Field(20, ge=2)
-    clear_window: int = Field(20, ge=2)
-    on_level: PositiveFloat = 30.0
-    off_level: PositiveFloat = 12.0
-    confirm_frames: int = Field(3, ge=1)
-    clear_frames: int = Field(5, ge=1)
-    step_confirm_frames: int = Field(8, ge=1)
-    tie_ratio: float = Field(0.7, gt=0, le=1)
-    fre_frames: int = Field(20, ge=1)
+    detect_window: int = Field(core.GeometrySettings.detect_window, ge=2)
+    clear_window: int = Field(core.GeometrySettings.clear_window, ge=2)
+    on_level: PositiveFloat = core.LatchSettings.on_level
+    off_level: PositiveFloat = core.LatchSettings.off_level
+    confirm_frames: int = Field(core.LatchSettings.confirm_frames, ge=1)
+    clear_frames: int = Field(core.LatchSettings.clear_frames, ge=1)
+    step_confirm_frames: int = Field(core.LatchSettings.step_confirm_frames, ge=1)
+    tie_ratio: float = Field(core.GeometrySettings.tie_ratio, gt=0, le=1)
+    fre_frames: int = Field(core.GeometrySettings.fre_frames, ge=1)
 
 
 class FilterConfig(_Section):
@@ -138,10 +135,10 @@ class FilterConfig(_Section):
     """
 
     model: Literal["paper", "white_jerk", "adaptive"] = "adaptive"
-    q: PositiveFloat = 1e-6
-    q_jerk_mm2_s5: PositiveFloat = 1e4
-    r_mm2: PositiveVector3 = (0.0225, 0.0225, 0.0441)
-    p0_diag: PositiveVector3 = (1.0, 1.0, 1.0)
+    q: PositiveFloat = core.ModelSettings.q
+    q_jerk_mm2_s5: PositiveFloat = core.ModelSettings.q_jerk_mm2_s5
+    r_mm2: PositiveVector3 = core.ModelSettings.r_mm2
+    p0_diag: PositiveVector3 = core.ModelSettings.p0_diag
     adaptive: AdaptiveConfig = AdaptiveConfig()
     gate: GateConfig = GateConfig()
     occlusion: OcclusionConfig = OcclusionConfig()
@@ -149,14 +146,12 @@ class FilterConfig(_Section):
     @property
     def gate_on(self) -> bool:
         """Whether the spike gate runs (``enabled: null`` → all models but ``paper``)."""
-        enabled = self.gate.enabled
-        return self.model != "paper" if enabled is None else enabled
+        return self.model != "paper" if self.gate.enabled is None else self.gate.enabled
 
     @property
     def occlusion_on(self) -> bool:
         """Whether occlusion tests and pose run for arrays with geometry."""
-        enabled = self.occlusion.enabled
-        return self.model != "paper" if enabled is None else enabled
+        return self.model != "paper" if self.occlusion.enabled is None else self.occlusion.enabled
 
 
 class AlertConfig(_Section):

@@ -35,7 +35,6 @@ frames are counts.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import NamedTuple, TypeVar
 
 import numpy as np
@@ -45,51 +44,13 @@ from .cache import FilterCache
 from .consistency import Whiteness, trimmed_mean_nis
 from .kalman import FilterBank, Proposal, StepResult
 from .noise import ProcessNoise
+from .settings import ModelSettings, SwitchSettings
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.intp]
 
 __all__ = ["MotionAdaptiveFilter", "Proposals", "SwitchSettings"]
-
-
-@dataclass(frozen=True)
-class SwitchSettings:
-    """Thresholds of the still/moving switch.
-
-    Attributes:
-        enter_nis: the still bank's smoothed trimmed-mean NIS above which the array is
-            moving (about 2.3 on average when still; a common lag of ~0.3 mm gives ~6).
-        smoothing: EWMA weight of the newest frame in that statistic, (0, 1].
-        still_speed_mm_s: the moving bank's median fiducial speed below which the
-            array may be still again, mm/s.
-        still_frames: frames the speed must stay below that before the still bank restarts.
-        settle_frames: frames the restarted still bank runs before it is used.
-        lag_level: the still bank's innovation whiteness (median lag-one
-            autocorrelation ρ over fiducials) above which it lags: moving.
-        lag_smoothing: EWMA weight of the newest frame in ρ, (0, 1].
-        fast_enter_nis: the moving bank's smoothed trimmed NIS above which the fast
-            bank is the output (with a fast bank).
-        fast_exit_nis: ... and below which the moving bank is the output again.
-        fast_warmup_frames: frames the fast bank runs after a start before it may be
-            the output.
-        coast_velocity_s: time constant of a coasting fiducial's velocity decay in the
-            moving and fast banks, s (``inf``: none).
-        coast_accel_s: the same for its acceleration, s.
-    """
-
-    enter_nis: float = 6.0
-    smoothing: float = 0.3
-    still_speed_mm_s: float = 5.0
-    still_frames: int = 20
-    settle_frames: int = 60
-    lag_level: float = 0.4
-    lag_smoothing: float = 0.1
-    fast_enter_nis: float = 12.0
-    fast_exit_nis: float = 4.0
-    fast_warmup_frames: int = 1
-    coast_velocity_s: float = 0.5
-    coast_accel_s: float = 0.05
 
 
 def _median_speed(result: StepResult) -> float:
@@ -148,7 +109,7 @@ class MotionAdaptiveFilter:
         r_mm2: tuple[float, float, float],
         p0_diag: tuple[float, float, float],
         settings: SwitchSettings,
-        moving_p0_diag: tuple[float, float, float] = (1.0, 1e4, 1e6),
+        moving_p0_diag: tuple[float, float, float] = ModelSettings.moving_p0_diag,
         fast_noise: ProcessNoise | None = None,
         cache: FilterCache | None = None,
     ) -> None:

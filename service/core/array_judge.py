@@ -18,7 +18,6 @@ clearing test (an anchored estimate is what it clears against). See
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -26,46 +25,15 @@ from numpy.typing import NDArray
 
 from .detector import OcclusionDetector
 from .geometry import RigidFitter
-from .occlusion import LatchSettings
-from .reconstruct import COAST_TRUST_FRAMES, PoseEstimate, Reconstructor
+from .reconstruct import PoseEstimate, Reconstructor
+from .settings import GeometrySettings
 from .steps import StepResult
 
-__all__ = [
-    "COAST_TRUST_FRAMES",
-    "ArrayJudge",
-    "FrameInputs",
-    "GeometrySettings",
-    "Judgement",
-    "PoseEstimate",
-]
+__all__ = ["ArrayJudge", "FrameInputs", "Judgement"]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int64]
-
-
-@dataclass(frozen=True)
-class GeometrySettings:
-    """The array's rigid geometry and the occlusion tests that use it.
-
-    Attributes:
-        geometry_mm: fiducials in the array frame, rows in the tracker's order, (N, 3) mm.
-        fre_max_mm: ``geometry`` alarm above this FRE of the trusted fit, mm.
-        fre_frames: consecutive frames above (or below) ``fre_max_mm`` to raise (clear).
-        detect_window: frames in the deletion test's window.
-        clear_window: frames in the window of a latched fiducial's own residual.
-        latch: raise/clear levels and frame counts.
-        tie_ratio: candidates whose deletion statistic is within this ratio of the best
-            are indistinguishable by geometry; the step test picks among them.
-    """
-
-    geometry_mm: FloatArray
-    fre_max_mm: float = 0.5
-    fre_frames: int = 20
-    detect_window: int = 20
-    clear_window: int = 20
-    latch: LatchSettings = field(default_factory=LatchSettings)
-    tie_ratio: float = 0.7
 
 
 class FrameInputs(NamedTuple):

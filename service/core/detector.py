@@ -24,10 +24,11 @@ from numpy.typing import NDArray
 
 from .geometry import DeletionTest, RigidFit, RigidFitter
 from .occlusion import OcclusionLatch, StepTest, WindowMean
+from .settings import GeometrySettings
 from .steps import StepResult
 
 if TYPE_CHECKING:
-    from .array_judge import FrameInputs, GeometrySettings
+    from .array_judge import FrameInputs
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

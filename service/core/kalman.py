@@ -24,6 +24,7 @@ from .cache import FilterCache, StartPath
 from .fused import WIDTH, Blocks, FusedStep
 from .groups import UNINITIALISED, CovarianceGroups
 from .noise import ProcessNoise, transition_block
+from .settings import ModelSettings
 from .steps import Prior, Proposal, StepResult, general_step, group_products, product
 
 __all__ = ["DT_JITTER_RTOL", "FilterBank", "Prior", "Proposal", "StepResult"]
@@ -58,7 +59,7 @@ class FilterBank:
         n: int,
         noise: ProcessNoise,
         r_mm2: FloatArray | tuple[float, float, float],
-        p0_diag: FloatArray | tuple[float, float, float] = (1.0, 1.0, 1.0),
+        p0_diag: FloatArray | tuple[float, float, float] = ModelSettings.p0_diag,
         cache: FilterCache | None = None,
     ) -> None:
         if n < 0:

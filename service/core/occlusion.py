@@ -30,10 +30,11 @@ them. All statistics are dimensionless (normalised by the noise variance).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from .settings import LatchSettings
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -318,23 +319,6 @@ def _second_largest(values: list[float]) -> float:
     if True in map(math.isnan, values):  # a builtin over the list: no Python calls
         return sorted(values, key=lambda value: (math.isnan(value), value))[-2]
     return sorted(values)[-2]
-
-
-@dataclass(frozen=True)
-class LatchSettings:
-    """Hysteresis of the ``occluded`` decision (levels are χ²-like, dimensionless).
-
-    ``step_confirm_frames`` replaces ``confirm_frames`` for a candidate named by the
-    step test alone: a reach that begins with one fiducial's motion (the one farthest
-    from the axis the array starts to turn about) looks like that fiducial's step for a
-    few frames, up to 6 in 30 minutes of hand-held data, and never longer.
-    """
-
-    on_level: float = 30.0
-    off_level: float = 12.0
-    confirm_frames: int = 3
-    clear_frames: int = 5
-    step_confirm_frames: int = 8
 
 
 class OcclusionLatch:

@@ -25,11 +25,12 @@ from .covered import StepEstimate, StillAnchor, fuse, reconstruction_gain
 from .detector import read_only
 from .geometry import RigidFit, RigidFitter, map_geometry
 from .occlusion import WindowMean
+from .settings import GeometrySettings
 from .status import RECONSTRUCTED, REJECTED
 from .steps import StepResult
 
 if TYPE_CHECKING:
-    from .array_judge import FrameInputs, GeometrySettings
+    from .array_judge import FrameInputs
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

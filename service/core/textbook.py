@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 from .equations import predict_covariance, update
 from .noise import ProcessNoise, transition_block
+from .settings import ModelSettings
 
 FloatArray = NDArray[np.float64]
 
@@ -45,7 +46,7 @@ class TextbookFilter:
         self,
         noise: ProcessNoise,
         r_mm2: FloatArray | tuple[float, float, float],
-        p0_diag: FloatArray | tuple[float, float, float] = (1.0, 1.0, 1.0),
+        p0_diag: FloatArray | tuple[float, float, float] = ModelSettings.p0_diag,
     ) -> None:
         self.noise = noise
         self.R = np.diag(np.asarray(r_mm2, dtype=np.float64))

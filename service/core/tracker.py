@@ -27,25 +27,20 @@ See ``docs/robustness.md`` for the statistics, thresholds and measured behaviour
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .adaptive import MotionAdaptiveFilter, SwitchSettings
-from .array_judge import (
-    COAST_TRUST_FRAMES,
-    ArrayJudge,
-    FrameInputs,
-    GeometrySettings,
-    PoseEstimate,
-)
+from .adaptive import MotionAdaptiveFilter
+from .array_judge import ArrayJudge, FrameInputs
 from .cache import FilterCache
 from .kalman import FilterBank, StepResult
 from .noise import ProcessNoise
 from .occlusion import gate_rows
 from .reacquire import FrameGate, Vouch, review, rigid_seeds
+from .reconstruct import COAST_TRUST_FRAMES, PoseEstimate
+from .settings import GateSettings, GeometrySettings, ModelSettings, SwitchSettings
 from .status import COASTING, INIT, LOST, REJECTED, TRACKING, FiducialStatus
 
 __all__ = [
@@ -92,26 +87,6 @@ class TrackResult(NamedTuple):
     moving: bool = False
 
 
-@dataclass(frozen=True)
-class GateSettings:
-    """The spike gate: reject a measurement whose predicted NIS exceeds ``nis_gate``.
-
-    Attributes:
-        nis_gate: χ² (3 dof) level; 30 is exceeded by chance about once in 10⁶ tests.
-        max_consecutive: frames in a row one fiducial may be rejected (a step outlasts it).
-        young_frames: a filter that (re)started fewer frames ago is not gated: its
-            prediction cannot be trusted yet.
-        reacquire: review the gate where the geometry or a gap has a say
-            (``ArrayTracker._returns``) and start restarted filters with the others'
-            motion; False: every fiducial is judged by its own prediction alone.
-    """
-
-    nis_gate: float = 30.0
-    max_consecutive: int = 2
-    young_frames: int = 20
-    reacquire: bool = True
-
-
 class ArrayTracker:
     """Filters, gate, occlusion tests and pose of one array.
 
@@ -138,7 +113,7 @@ class ArrayTracker:
         p0_diag: tuple[float, float, float],
         *,
         moving_noise: ProcessNoise | None = None,
-        moving_p0_diag: tuple[float, float, float] = (1.0, 1e4, 1e6),
+        moving_p0_diag: tuple[float, float, float] = ModelSettings.moving_p0_diag,
         switch: SwitchSettings | None = None,
         fast_noise: ProcessNoise | None = None,
         gate: GateSettings | None = None,
@@ -203,7 +178,7 @@ class ArrayTracker:
             else None
         )
         self.vouch = (
-            Vouch(geometry.geometry_mm, self.r_mm2, gate.nis_gate if gate else 30.0)
+            Vouch(geometry.geometry_mm, self.r_mm2, (gate or GateSettings()).nis_gate)
             if geometry is not None
             else None
         )

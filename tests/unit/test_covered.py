@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from kf_clients.sim.scenarios.paper import PAPER_GEOMETRY_MM
-from kf_service.core.array_judge import GeometrySettings
 from kf_service.core.covered import StepEstimate, StillAnchor, fuse, inv3, reconstruction_gain
 from kf_service.core.geometry import RigidFitter
+from kf_service.core.settings import GeometrySettings
 
 
 def others_of(row: int, n: int = 4) -> np.ndarray:
