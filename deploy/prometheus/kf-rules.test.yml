@@ -62,6 +62,24 @@ tests:
         alertname: KfStreamSilent
         exp_alerts: []
 
+  - name: an instance that steps down to standby stops receiving, and is not silent for it
+    interval: 5s
+    input_series:
+      # or-a served cam0/femur for 1 min, then stood by (its standby took over)
+      - series: 'kf_stream_frames_received_total{job="kf-service", instance="or-a:9464", tracker="cam0", array="femur"}'
+        values: "0+1000x12 12000x60"
+      - series: 'kf_serving{job="kf-service", instance="or-a:9464"}'
+        values: "1x12 0x60"
+      # or-b stood by for 1 min, then served it
+      - series: 'kf_stream_frames_received_total{job="kf-service", instance="or-b:9464", tracker="cam0", array="femur"}'
+        values: "0x12 0+1000x60"
+      - series: 'kf_serving{job="kf-service", instance="or-b:9464"}'
+        values: "0x12 1x60"
+    alert_rule_test:
+      - eval_time: 3m
+        alertname: KfStreamSilent
+        exp_alerts: []
+
   # -- KfFramesRejected -----------------------------------------------------------------
   - name: rejected frames alert by reason, and stop 5 min after the last one
     interval: 5s

@@ -28,10 +28,12 @@ groups:
       - alert: KfStreamSilent
         # A (tracker, array) stream that had frames in the last 15 min has had none for
         # 30 s: a tracker host, its cable, or its certificate. Limited to 15 min so that
-        # the end of a procedure (the tracker switched off) does not alert for ever.
+        # the end of a procedure (the tracker switched off) does not alert for ever. A
+        # standby files nothing (kf_serving 0): an instance that stepped down is not silent.
         expr: |
           increase(kf_stream_frames_received_total[30s]) == 0
             and increase(kf_stream_frames_received_total[15m]) > 0
+            unless on (job, instance) kf_serving == 0
         for: 10s
         labels:
           severity: warning
