@@ -146,7 +146,7 @@ def test_a_standby_takes_over_within_a_second_of_the_active_dying(
     # (the token goes at once with a killed process's sockets).
     first_b = min(t for t, *_ in from_b)
     assert first_b > killed_at
-    assert first_b - killed_at < 3.0  # 1 s is the target; benchmarks/faults.py measures it
+    assert first_b - killed_at < 3.0  # 1 s is the target; benchmarks/takeover.py measures it
     assert max(t for t, *_ in from_a) < first_b  # never both
     # Its filters began anew, and it says so on each stream's first frame.
     for array in ARRAYS[:2]:
