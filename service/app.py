@@ -190,6 +190,10 @@ class Service:
             self._guarded_call(self.frames.take_tools)
         if taken is None:
             return False
+        if not self.ingest.serving:
+            # Taken before the stall, and the instance stood down since: its stream is
+            # forgotten and a standby may serve it now. Nothing of it is published here.
+            return True
         try:
             self.frames.handle(taken)
         except Exception:  # a bug must not take the theatre's tracking down with it
