@@ -224,7 +224,13 @@ def test_replay_through_a_fresh_service_reproduces_its_filtered_output(
     after = {f.seq: f for f in (_without_publish_time(p) for _, p in replayed)}
     common = sorted(before.keys() & after.keys())
     assert len(common) >= 0.9 * sent
-    assert [after[seq] for seq in common] == [before[seq] for seq in common]
+    differing = [
+        (seq, name, getattr(before[seq], name), getattr(after[seq], name))
+        for seq in common
+        for name in FilteredFrame.__struct_fields__
+        if getattr(before[seq], name) != getattr(after[seq], name)
+    ]
+    assert differing == [], f"(seq, field, recorded, replayed), first: {differing[:3]}"
     # The replay gave the array its recorded geometry: the pose is there again.
     assert all(after[seq].pose is not None for seq in common[-10:])
     # The stream did exercise gaps and missing fiducials, not just the easy case.
