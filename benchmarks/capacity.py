@@ -6,8 +6,9 @@ answers is at most 10 ms. The load comes from ``--senders`` processes
 (``benchmarks/load.py arrays``), each a tracker with its share of the arrays, so that
 no single Python process is the bottleneck; this process only receives and measures
 (age = receive time − the frame's ``t_ns``, its scheduled capture time on this host's
-clock). Targets, started once and swept in turn, N = 2, 4, 8, 12, 16, 24, 32, 48, 64
-until one fails twice in a row:
+clock). Targets, all started first; the sweep, N = 2, 4, 8, 12, 16, 24, 32, 48, 64,
+drives each target in turn at each N (so the host's load weighs on all alike) and
+drops a target once it fails twice in a row; its capacity is the largest N it carried:
 
 * ``relay``: ``benchmarks/relay.py``, decode and republish (the baseline);
 * ``service``: ``kf-service`` with ``deploy/or.yaml``'s defaults;
@@ -17,12 +18,15 @@ until one fails twice in a row:
     python benchmarks/capacity.py [--duration 4] [--senders 2] [--targets relay,service]
 
 It prints each run and, at the end, the largest N each target carried, with the
-services' ratios to the relay.
+services' ratios to the relay, by two rules: the issue's (loss ≤ 0.1 %, p99 ≤ 10 ms) and
+the same with a frame older than 20 ms at the receiver counted as lost, for every target
+alike (the service sheds such a frame by its age bound; the relay delivers it late).
 """
 
 from __future__ import annotations
 
 import argparse
+import bisect
 import subprocess
 import sys
 import tempfile
@@ -38,6 +42,8 @@ from kf_service.transport import Bus, BusSettings
 SWEEP = (2, 4, 8, 12, 16, 24, 32, 48, 64)
 MAX_LOSS = 0.001
 MAX_P99_S = 0.010
+#: A frame older than this at the receiver is late (``overload.max_age_ms``'s default).
+MAX_AGE_S = 0.020
 
 
 def geometry_yaml(n_arrays: int) -> str:
@@ -54,15 +60,29 @@ class Result:
     arrays: int
     sent: int
     received: int
+    timely: int
     p99_s: float
 
     @property
     def loss(self) -> float:
+        """Frames never answered, a fraction of those sent."""
         return 1.0 - self.received / self.sent if self.sent else 1.0
 
     @property
+    def late_or_lost(self) -> float:
+        """Frames not answered within ``MAX_AGE_S``, a fraction of those sent."""
+        return 1.0 - self.timely / self.sent if self.sent else 1.0
+
+    @property
     def carried(self) -> bool:
+        """The issue's rule: loss ≤ 0.1 % and p99 ≤ 10 ms."""
         return self.loss <= MAX_LOSS and self.p99_s <= MAX_P99_S
+
+    @property
+    def carried_timely(self) -> bool:
+        """The same with a frame later than ``MAX_AGE_S`` counted as lost, for every
+        target alike: the service sheds such a frame, the relay delivers it late."""
+        return self.late_or_lost <= MAX_LOSS and self.p99_s <= MAX_P99_S
 
 
 def drive(endpoints: list[str], n_arrays: int, senders: int, duration_s: float) -> Result:
@@ -104,7 +124,8 @@ def drive(endpoints: list[str], n_arrays: int, senders: int, duration_s: float) 
     with lock:
         ordered = sorted(ages)
     p99 = ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))] if ordered else float("inf")
-    return Result(n_arrays, measured, len(seen), p99)
+    timely = bisect.bisect_right(ordered, MAX_AGE_S)
+    return Result(n_arrays, measured, len(seen), timely, p99)
 
 
 def main() -> int:
@@ -124,58 +145,70 @@ def main() -> int:
 
     def service(name: str, config: Path, *extra: str) -> Target:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
+        instance = name.replace(" ", "-").replace("+", "-")
         argv = [kf_service, "--config", str(config), "--listen", endpoint,
-                "--metrics-port", str(free_port()), "--instance", name.replace(" ", "-"),
+                "--metrics-port", str(free_port()), "--instance", instance,
                 *extra]  # fmt: skip
         return Target(name, argv, endpoint, "ready:")
 
     print(f"# {args.duration:g} s per run, {args.senders} sender processes, 200 fps, "
           f"4 fiducials; carried: loss ≤ {MAX_LOSS:.1%} and p99 ≤ "
           f"{MAX_P99_S * 1e3:g} ms")  # fmt: skip
-    print("\n| target | arrays | loss | p99 age ms | carried |")
-    print("|---|---:|---:|---:|---|")
-    best: dict[str, int] = {}
+    print("\n| target | arrays | lost | late (> 20 ms) or lost | p99 age ms | carried |"
+          " | carried, late counted as lost |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---|---|")
+    # Every target is started first and the sweep interleaves them (N arrays for each in
+    # turn, then the next N), so that the load of this shared host weighs on all alike.
+    started: dict[str, list[Target]] = {}
     try:
         for name in chosen:
             if name == "relay":
                 ep = f"tcp/127.0.0.1:{free_port()}"
                 argv = [sys.executable, str(HERE / "relay.py"), "--listen", ep,
                         "--metrics-port", str(free_port())]  # fmt: skip
-                targets = [Target("relay", argv, ep, "ready")]
+                started[name] = [Target("relay", argv, ep, "ready")]
             elif name == "service":
-                targets = [service(name, plain)]
+                started[name] = [service(name, plain)]
             elif name == "service+geometry":
-                targets = [service(name, geometry)]
+                started[name] = [service(name, geometry)]
             elif name == "2 shards":
-                targets = [service("shard-0", plain, "--shard", "0/2"),
-                           service("shard-1", plain, "--shard", "1/2")]  # fmt: skip
+                started[name] = [service("shard-0", plain, "--shard", "0/2"),
+                                 service("shard-1", plain, "--shard", "1/2")]  # fmt: skip
             else:
                 raise SystemExit(f"unknown target {name!r}")
-            try:
-                best[name] = 0
-                failures = 0
-                for n in SWEEP:
-                    result = drive([t.endpoint for t in targets], n, args.senders, args.duration)
-                    print(f"| {name} | {n} | {result.loss:.2%} | {result.p99_s * 1e3:.1f} | "
-                          f"{'yes' if result.carried else 'no'} |", flush=True)  # fmt: skip
-                    if result.carried:
-                        best[name], failures = n, 0
-                    else:
-                        failures += 1
-                        if failures == 2:
-                            break
-            finally:
-                for target in targets:
-                    target.stop()
+        best = {name: 0 for name in chosen}
+        best_timely = {name: 0 for name in chosen}
+        failures = {name: 0 for name in chosen}
+        for n in SWEEP:
+            for name, targets in started.items():
+                if failures[name] >= 2:
+                    continue
+                result = drive([t.endpoint for t in targets], n, args.senders, args.duration)
+                print(f"| {name} | {n} | {result.loss:.2%} | {result.late_or_lost:.2%} | "
+                      f"{result.p99_s * 1e3:.1f} | {'yes' if result.carried else 'no'} | "
+                      f"{'yes' if result.carried_timely else 'no'} |", flush=True)  # fmt: skip
+                if result.carried:
+                    best[name] = n
+                if result.carried_timely:
+                    best_timely[name] = n
+                if result.carried or result.carried_timely:
+                    failures[name] = 0
+                else:
+                    failures[name] += 1
     finally:
+        for targets in started.values():
+            for target in targets:
+                target.stop()
         plain.unlink()
         geometry.unlink()
-    print("\n| target | arrays carried | ratio to the relay |")
-    print("|---|---:|---:|")
-    relay = best.get("relay")
-    for name, n in best.items():
-        ratio = f"{n / relay:.2f}" if relay else "—"
-        print(f"| {name} | {n} | {ratio} |")
+    print("\n| target | arrays carried (issue's rule) | ratio to the relay |"
+          " carried, late counted as lost | ratio to the relay |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|")
+    relay, relay_timely = best.get("relay"), best_timely.get("relay")
+    for name in best:
+        ratio = f"{best[name] / relay:.2f}" if relay else "—"
+        ratio_timely = f"{best_timely[name] / relay_timely:.2f}" if relay_timely else "—"
+        print(f"| {name} | {best[name]} | {ratio} | {best_timely[name]} | {ratio_timely} |")
     return 0
 
 
