@@ -240,6 +240,8 @@ class Collector:
             except msgspec.DecodeError:
                 self.undecodable += 1
                 continue
+            if alert.repeat:  # a reminder that an alert is still active, not an edge
+                continue
             where = f" fiducial {alert.fiducial}" if alert.fiducial is not None else ""
             edge = "raised" if alert.active else "cleared"
             self.alerts.append(f"{alert.kind} {edge}{where} at seq {alert.seq}")

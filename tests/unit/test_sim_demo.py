@@ -47,6 +47,15 @@ def test_collector_decodes_positions_by_seq_and_counts_what_does_not_decode() ->
     assert len(collector.alerts) == 1
 
 
+def test_collector_lists_edges_not_the_repetitions_of_an_active_alert() -> None:
+    collector = Collector(paper.generate(seed=0, n_frames=10))
+    for seq, repeat in ((4, False), (6, True), (8, True)):
+        alert = Alert(seq=seq, t_ns=0, kind="overload", active=True, repeat=repeat)
+        collector.on_alert("kf/alerts/sim/array0", encode(alert))
+    collector.decode_new()
+    assert collector.alerts == ["overload raised at seq 4"]
+
+
 def test_rms_3d_ignores_rows_with_nan() -> None:
     error = np.array([[[3.0, 4.0, 0.0], [np.nan, 0.0, 0.0]], [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]])
     assert rms_3d_mm(error) == np.sqrt(25.0 / 3)
