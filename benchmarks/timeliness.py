@@ -22,6 +22,7 @@ received. For the service it also prints frames shed (``kf_frames_shed_total``) 
 from __future__ import annotations
 
 import argparse
+import re
 import statistics
 import subprocess
 import sys
@@ -71,11 +72,15 @@ def metric(url: str, name: str) -> float:
 
 def measured_shed(url: str, n_arrays: int) -> float:
     """Frames shed of the measured arrays (bench/a0 …), not of a flood beside them."""
-    series = 'kf_stream_frames_shed_total{{array="a{}",tracker="bench"}}'
-    wanted = {series.format(k) for k in range(n_arrays)}
+    wanted = {("bench", f"a{k}") for k in range(n_arrays)}
     text = urllib.request.urlopen(url, timeout=5).read().decode()
-    return sum(float(line.split()[-1]) for line in text.splitlines()
-               if line.rsplit(" ", 1)[0] in wanted)  # fmt: skip
+    total = 0.0
+    for line in text.splitlines():
+        if line.startswith("kf_stream_frames_shed_total{"):
+            labels = dict(re.findall(r'(\w+)="([^"]*)"', line))
+            if (labels.get("tracker"), labels.get("array")) in wanted:
+                total += float(line.split()[-1])
+    return total
 
 
 def main() -> int:
