@@ -138,6 +138,7 @@ def main() -> int:
                         raised += (
                             metric(metrics_url, 'kf_alerts_total{kind="overload"}') - before[1]
                         )
+                        own += measured_shed(metrics_url, n_arrays) - before[2]
                 p50 = statistics.median(r.percentile(0.50) for r in runs)
                 p99 = statistics.median(r.percentile(0.99) for r in runs)
                 lost = sum(r.sent - r.received for r in runs)
