@@ -16,7 +16,7 @@ clock): p50 and p99 over the measured arrays, and loss = measured frames sent bu
 received. For the service it also prints frames shed (``kf_frames_shed_total``) and the
 ``overload`` alerts raised. The relay has no age bound: it shows what queueing does.
 
-    python benchmarks/timeliness.py [--duration 5] [--repeats 1] [--quick]
+    python benchmarks/timeliness.py [--duration 5] [--repeats 1] [--quick] [--only flood]
 """
 
 from __future__ import annotations
@@ -88,7 +88,13 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=5.0, help="seconds per run")
     parser.add_argument("--repeats", type=int, default=1, help="runs per target and condition")
     parser.add_argument("--quick", action="store_true", help="2 s runs")
+    parser.add_argument(
+        "--only",
+        default="idle,busy,slow-subscriber,flood",
+        help="comma-separated conditions: idle, busy, slow-subscriber, flood",
+    )
     args = parser.parse_args()
+    chosen = set(args.only.split(","))
     if args.quick:
         args.duration = 2.0
 
@@ -117,6 +123,7 @@ def main() -> int:
         ("slow UI (sleeps 0.3 s)", 4, ("slow-subscriber",)),
         ("flood beside 4 arrays", 4, ("flood",)),
     ]
+    conditions = [c for c in conditions if (c[2][0] if c[2] else "idle") in chosen]
     print(f"# {args.repeats} × {args.duration:g} s per target and condition; 200 fps, 4 fiducials")
     print("\n| condition | arrays | target | p50 age ms | p99 age ms | lost | shed"
           " (of the measured arrays) | overload raised |")  # fmt: skip
