@@ -60,8 +60,14 @@ MODELS: dict[str, dict[str, object]] = {
 }
 
 
+#: Filter keys every configuration of this run takes first (``--no-fusion`` sets
+#: ``fusion.enabled: false``: the same run without the rigid fusion, for comparison).
+BASE_SECTION: dict[str, object] = {}
+
+
 def config(filter_section: dict[str, object], geometry_mm: np.ndarray | None) -> ServiceConfig:
     """A configuration with the given filter section and, optionally, the array's geometry."""
+    filter_section = {**BASE_SECTION, **filter_section}
     arrays = ()
     if geometry_mm is not None:
         fiducials = {i + 1: tuple(map(float, row)) for i, row in enumerate(geometry_mm)}
@@ -354,7 +360,12 @@ def main() -> None:
     parser.add_argument(
         "--fast-seeds", type=int, default=10, help="60 s fast streams per band (default 10)"
     )
+    parser.add_argument(
+        "--no-fusion", action="store_true", help="filter.fusion.enabled: false throughout"
+    )
     args = parser.parse_args()
+    if args.no_fusion:
+        BASE_SECTION["fusion"] = {"enabled": False}
     seeds = range(args.seeds)
     t0 = time.perf_counter()
     rows: list[tuple[str, str]] = []
@@ -558,7 +569,8 @@ def main() -> None:
         )
 
     width = max(len(name) for name, _ in rows)
-    print(f"robustness over {args.seeds} seeds ({time.perf_counter() - t0:.0f} s)")
+    fusion = "off" if args.no_fusion else "on (where there is geometry)"
+    print(f"robustness over {args.seeds} seeds, fusion {fusion} ({time.perf_counter() - t0:.0f} s)")
     for name, value in rows:
         print(f"{name:<{width}}  {value}")
 

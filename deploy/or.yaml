@@ -125,6 +125,24 @@ filter:
     # `geometry` alert. Default 20.
     fre_frames: 20
 
+  fusion:
+    # Rigid fusion, for arrays listed under `arrays` where the occlusion tests run:
+    # the array's pose is filtered from its trusted fiducials' measurements and each
+    # fiducial's published `xyz` is where that pose places it; its own filter's
+    # estimate is published beside it (`own_xyz`, docs/protocol.md). A covered
+    # fiducial, and every fiducial while the fast model is the output, keeps its own
+    # estimate. false = every fiducial's own estimate, as before. Default true.
+    enabled: true
+    # The moving pose model: white jerk on the array's centroid, mm²/s⁵ (the still
+    # pose model is `q`'s made rigid). Default 3.0e4.
+    moving_q_jerk_mm2_s5: 3.0e4
+    # The moving model's rotation noise, in units of its centroid's. Default 0.5.
+    rotation_share: 0.5
+    # Probability per frame that a still array starts moving. Default 1.0e-4.
+    to_moving: 1.0e-4
+    # Probability per frame that a moving array stops. Default 1.0e-2.
+    to_still: 1.0e-2
+
 alerts:
   # Frames a fiducial seen before may be absent before `missing` is raised. Default 2.
   missing_after_frames: 2

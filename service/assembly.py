@@ -12,7 +12,14 @@ import numpy as np
 
 from .config import ArrayConfig, FilterConfig, ServiceConfig
 from .core import FilterCache, PaperNoise, ProcessNoise, WhiteJerkNoise
-from .core.settings import GateSettings, GeometrySettings, LatchSettings, SwitchSettings
+from .core.rigid_fusion import PoseModels
+from .core.settings import (
+    FusionSettings,
+    GateSettings,
+    GeometrySettings,
+    LatchSettings,
+    SwitchSettings,
+)
 from .core.tracker import ArrayTracker
 
 
@@ -40,6 +47,21 @@ def _geometry(
             o.on_level, o.off_level, o.confirm_frames, o.clear_frames, o.step_confirm_frames
         ),
         tie_ratio=o.tie_ratio,
+    )
+
+
+def _fusion(config: FilterConfig, n: int) -> PoseModels:
+    """The rigid fusion's two pose models (``core/rigid_fusion.py``) for ``n`` fiducials:
+    the still one the still bank's model made rigid."""
+    f = config.fusion
+    settings = FusionSettings(
+        moving_q_jerk_mm2_s5=f.moving_q_jerk_mm2_s5,
+        rotation_share=f.rotation_share,
+        to_moving=f.to_moving,
+        to_still=f.to_still,
+    )
+    return PoseModels.of(
+        process_noise(config), n, settings, config.p0_diag, config.adaptive.moving_p0_diag
     )
 
 
@@ -101,4 +123,5 @@ def build_tracker(
         gate=gate,
         geometry=geometry,
         cache=cache,
+        fusion=_fusion(f, len(fiducial_ids)) if geometry is not None and f.fusion_on else None,
     )

@@ -126,6 +126,25 @@ class OcclusionConfig(_Section):
     fre_frames: int = Field(core.GeometrySettings.fre_frames, ge=1)
 
 
+class FusionConfig(_Section):
+    """The rigid fusion, for arrays with geometry where the occlusion tests run: the
+    array's pose filtered from its trusted fiducials' measurements and published as
+    their positions, each fiducial's own estimate beside it (``service/core/
+    rigid_fusion.py``, ``docs/method.md``).
+
+    The still pose model is the still model's (``filter.q``) made rigid; the moving one
+    is white jerk with ``moving_q_jerk_mm2_s5`` on the array's centroid and
+    ``rotation_share`` of it on its rotation. ``to_moving``/``to_still`` are the
+    probabilities per frame that a still array starts moving and a moving one stops.
+    """
+
+    enabled: bool = core.FusionSettings.enabled
+    moving_q_jerk_mm2_s5: PositiveFloat = core.FusionSettings.moving_q_jerk_mm2_s5
+    rotation_share: PositiveFloat = core.FusionSettings.rotation_share
+    to_moving: float = Field(core.FusionSettings.to_moving, gt=0, lt=1)
+    to_still: float = Field(core.FusionSettings.to_still, gt=0, lt=1)
+
+
 class FilterConfig(_Section):
     """The per-fiducial Kalman filter (``service/core``).
 
@@ -142,6 +161,7 @@ class FilterConfig(_Section):
     adaptive: AdaptiveConfig = AdaptiveConfig()
     gate: GateConfig = GateConfig()
     occlusion: OcclusionConfig = OcclusionConfig()
+    fusion: FusionConfig = FusionConfig()
 
     @property
     def gate_on(self) -> bool:
@@ -152,6 +172,12 @@ class FilterConfig(_Section):
     def occlusion_on(self) -> bool:
         """Whether occlusion tests and pose run for arrays with geometry."""
         return self.model != "paper" if self.occlusion.enabled is None else self.occlusion.enabled
+
+    @property
+    def fusion_on(self) -> bool:
+        """Whether arrays with geometry publish their fused pose (it needs the occlusion
+        tests' trust, so those too)."""
+        return self.occlusion_on and self.fusion.enabled
 
 
 class AlertConfig(_Section):

@@ -40,6 +40,7 @@ from .wire import (
     FiducialState,
     FilteredFiducial,
     FilteredFrame,
+    OwnEstimate,
     Pose,
     RawFrame,
     Status,
@@ -345,7 +346,24 @@ class ArrayPipeline:
             pose=self._pose(result),
             instance=self.instance,
             restarted=self._fresh,
+            own=self._own(result, statuses) if result.fused else None,
         )
+
+    def _own(self, result: TrackResult, statuses: list[Status]) -> list[OwnEstimate] | None:
+        """Every fiducial's own estimate beside the fused ones (``statuses`` as
+        published: a lost fiducial has none)."""
+        if result.own_position_mm is None or result.own_std_mm is None:
+            return None
+        own = []
+        for fid, xyz, std, status in zip(
+            self.ids, result.own_position_mm.tolist(), result.own_std_mm.tolist(), statuses,
+            strict=True,
+        ):  # fmt: skip
+            finite = status != "lost" and math.isfinite(sum(xyz) + sum(std))
+            own.append(
+                OwnEstimate(fid, tuple(xyz), tuple(std)) if finite else OwnEstimate(fid, None, None)
+            )
+        return own
 
     def _pose(self, result: TrackResult) -> Pose | None:
         pose = result.pose

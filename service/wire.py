@@ -88,6 +88,16 @@ class Pose(msgspec.Struct, frozen=True):
     fiducials_used: list[int]
 
 
+class OwnEstimate(msgspec.Struct, frozen=True):
+    """One fiducial's own estimate (its filter, or its reconstruction from the pose),
+    published beside the fused one where the rigid fusion runs: position and 1-σ per
+    axis, mm; None where the fiducial is lost."""
+
+    id: int
+    xyz: tuple[float, float, float] | None
+    std: tuple[float, float, float] | None
+
+
 class FilteredFrame(msgspec.Struct, frozen=True):
     """The service's answer to one accepted RawFrame (same ``seq`` and ``t_ns``)."""
 
@@ -103,6 +113,10 @@ class FilteredFrame(msgspec.Struct, frozen=True):
     #: start, a takeover by a standby, a tracker restart, a new tool definition); added
     #: in v1.
     restarted: bool = False
+    #: With the rigid fusion on this frame, every fiducial's own estimate, in the order
+    #: of ``fiducials`` (whose ``xyz`` are then the fused pose's placements, but a
+    #: covered fiducial's); None otherwise (added in v1).
+    own: list[OwnEstimate] | None = None
 
 
 class Alert(msgspec.Struct, frozen=True):

@@ -143,6 +143,12 @@ class MotionAdaptiveFilter:
         self.still_run = 0
 
     @property
+    def waiting_still(self) -> bool:
+        """Moving, and not yet slow enough to restart the still bank: the rigid fusion
+        holds its moving pose model meanwhile (``rigid_fusion``)."""
+        return self.moving and self._settled < 0
+
+    @property
     def output_bank(self) -> FilterBank:
         """The bank whose estimates are published this frame."""
         return self._output_of(self.moving_bank, self.still, self.fast_bank)

@@ -32,8 +32,10 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from .adaptive import MotionAdaptiveFilter
 from .covered import reconstruction_gain
 from .geometry import RigidFitter, rigid_motion_design
+from .kalman import StepResult
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -144,6 +146,32 @@ def rigid_seeds(
     v = np.array([rigid_rate(points, velocities, position_mm[r]) for r in rows])
     a = np.array([rigid_rate(points, accels, position_mm[r]) for r in rows])
     return rows, v, a
+
+
+def seed_started(adaptive: MotionAdaptiveFilter, result: StepResult) -> StepResult:
+    """Filters that started on this frame take the rigid motion of the others.
+
+    The others are the output bank's fiducials that took a measurement on this frame
+    (``result``, the motion-adaptive filter's step); their posterior velocities and
+    accelerations, fitted as a rigid motion, give the velocity and acceleration at the
+    started fiducial's measurement. With no such other fiducial a filter starts at
+    rest, as the paper's does. Only the moving banks are seeded
+    (``MotionAdaptiveFilter.seed``); the result's velocities follow where they are the
+    output.
+    """
+    others = result.updated
+    if not others.any():
+        return result
+    x = adaptive.output_bank.x
+    rows, v, a = rigid_seeds(
+        result.position_mm, result.velocity_mm_s, x[:, :, 2], others, result.initialised
+    )
+    adaptive.seed(rows, v, a)
+    if not adaptive.moving:
+        return result  # the output is the still bank, which is not seeded
+    velocity = result.velocity_mm_s.copy()
+    velocity[rows] = v
+    return result._replace(velocity_mm_s=velocity)
 
 
 def rigid_rate(points_mm: FloatArray, rates: FloatArray, at_mm: FloatArray) -> FloatArray:

@@ -149,3 +149,36 @@ class GeometrySettings:
     clear_window: int = 20
     latch: LatchSettings = field(default_factory=LatchSettings)
     tie_ratio: float = 0.7
+
+
+@dataclass(frozen=True)
+class FusionSettings:
+    """The rigid fusion (``rigid_fusion.py``): the array's pose filtered from its trusted
+    fiducials' measurements and published as their positions (with geometry).
+
+    The still pose model is the still bank's (``ModelSettings.q``) made rigid; the
+    moving one is white jerk on the array's centroid with ``rotation_share`` of it on
+    its rotation. The chain between them: probabilities per frame.
+
+    Attributes:
+        enabled: publish the fused pose where the occlusion tests run (with geometry).
+        moving_q_jerk_mm2_s5: the moving pose model's spectral density, mm²/s⁵.
+        rotation_share: the moving model's rotation noise in units of its centroid's
+            (projected per fiducial), dimensionless.
+        to_moving: probability per frame that a still array starts moving.
+        to_still: probability per frame that a moving array stops.
+        copy_below: while its probability is below this the still model waits as a
+            copy of the moving one ...
+        wake_above: ... until its probability rises above this (a hysteresis: a start
+            costs more than a step).
+        floor: no model's probability falls below this (so that either can return).
+    """
+
+    enabled: bool = True
+    moving_q_jerk_mm2_s5: float = 3e4
+    rotation_share: float = 0.5
+    to_moving: float = 1e-4
+    to_still: float = 1e-2
+    copy_below: float = 1e-3
+    wake_above: float = 1e-2
+    floor: float = 1e-9

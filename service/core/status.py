@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from enum import IntEnum
 
+import numpy as np
+from numpy.typing import NDArray
+
 
 class FiducialStatus(IntEnum):
     """Per-fiducial status codes; the wire names are the lower-case member names."""
@@ -23,3 +26,26 @@ COASTING = int(FiducialStatus.COASTING)
 REJECTED = int(FiducialStatus.REJECTED)
 RECONSTRUCTED = int(FiducialStatus.RECONSTRUCTED)
 LOST = int(FiducialStatus.LOST)
+
+
+def status_codes(
+    live: list[bool], rejected: list[bool], started: list[bool], updated: list[bool]
+) -> NDArray[np.int8]:
+    """Each fiducial's code, (N,), from its masks (N bools each), in the codes'
+    precedence: lost (no filter), then rejected, then init (started on this frame),
+    then tracking (updated), else coasting."""
+    return np.array(
+        [
+            LOST
+            if not alive
+            else REJECTED
+            if spike
+            else INIT
+            if start
+            else TRACKING
+            if took
+            else COASTING
+            for alive, spike, start, took in zip(live, rejected, started, updated, strict=True)
+        ],
+        dtype=np.int8,
+    )

@@ -19,7 +19,10 @@ fiducial lost. The order of one step:
    fiducials (``reacquire.rigid_rate``) instead of ``v = a = 0``;
 3. with geometry, ``array_judge.ArrayJudge``: the occlusion tests name a shifted
    fiducial, the pose is fitted to the trusted filtered positions and the others are
-   reconstructed from it.
+   reconstructed from it;
+4. with geometry and ``fusion``, ``fusion_step.ArrayFusion``: the array's pose filtered
+   from the trusted fiducials' measurements is published as their positions, each
+   fiducial's own estimate beside it.
 
 See ``docs/robustness.md`` for the statistics, thresholds and measured behaviour.
 """
@@ -27,7 +30,6 @@ See ``docs/robustness.md`` for the statistics, thresholds and measured behaviour
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,13 +37,16 @@ from numpy.typing import NDArray
 from .adaptive import MotionAdaptiveFilter
 from .array_judge import ArrayJudge, FrameInputs
 from .cache import FilterCache
+from .fusion_step import ArrayFusion
 from .kalman import FilterBank, StepResult
 from .noise import ProcessNoise
 from .occlusion import gate_rows
-from .reacquire import FrameGate, Vouch, review, rigid_seeds
+from .reacquire import FrameGate, Vouch, review, seed_started
 from .reconstruct import COAST_TRUST_FRAMES, PoseEstimate
+from .rigid_fusion import PoseModels
 from .settings import GateSettings, GeometrySettings, ModelSettings, SwitchSettings
-from .status import COASTING, INIT, LOST, REJECTED, TRACKING, FiducialStatus
+from .status import TRACKING, FiducialStatus, status_codes
+from .track_result import TrackResult
 
 __all__ = [
     "ArrayTracker",
@@ -54,37 +59,6 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-
-
-class TrackResult(NamedTuple):
-    """One frame's output for an array of ``N`` fiducials.
-
-    A NamedTuple rather than a frozen dataclass: built on every frame, it costs a third
-    of the dataclass's construction.
-
-    Attributes:
-        position_mm: published position, (N, 3); NaN where no estimate exists.
-        velocity_mm_s: velocity, (N, 3).
-        std_mm: 1-σ of the position per axis, (N, 3).
-        nis: normalised innovation squared where a measurement was used, else NaN, (N,).
-        status: ``FiducialStatus`` codes, (N,).
-        occluded: the fiducial is judged covered (shifted), with hysteresis, (N,).
-        occlusion_shift_mm: estimated size of that shift, mm, NaN where not occluded, (N,).
-        pose: the array's rigid pose, or None without geometry or < 3 trusted fiducials.
-        geometry_alarm: the fit residual has stayed above the array's ``fre_max_mm``.
-        moving: the motion-adaptive filter is on its moving model this frame.
-    """
-
-    position_mm: FloatArray
-    velocity_mm_s: FloatArray
-    std_mm: FloatArray
-    nis: FloatArray
-    status: NDArray[np.int8]
-    occluded: BoolArray | None = None
-    occlusion_shift_mm: FloatArray | None = None
-    pose: PoseEstimate | None = None
-    geometry_alarm: bool = False
-    moving: bool = False
 
 
 class ArrayTracker:
@@ -103,6 +77,8 @@ class ArrayTracker:
         geometry: the array's geometry and occlusion settings, or None (no pose).
         cache: start paths shared with the other trackers of the same owner (one per
             service instance); None for the tracker's own.
+        fusion: publish the array's fused pose (``fusion_step``; needs ``geometry``),
+            or None.
     """
 
     def __init__(
@@ -119,6 +95,7 @@ class ArrayTracker:
         gate: GateSettings | None = None,
         geometry: GeometrySettings | None = None,
         cache: FilterCache | None = None,
+        fusion: PoseModels | None = None,
     ) -> None:
         self.n = n
         self.r_mm2 = np.asarray(r_mm2, dtype=np.float64)
@@ -182,6 +159,13 @@ class ArrayTracker:
             if geometry is not None
             else None
         )
+        # The array's pose, filtered from the trusted fiducials' measurements and
+        # published as their positions, each fiducial's own estimate beside it.
+        self.fusion = (
+            ArrayFusion(geometry.geometry_mm, fusion, self.r_mm2)
+            if fusion is not None and geometry is not None
+            else None
+        )
 
     def _output_bank(self) -> FilterBank:
         return self.adaptive.output_bank if self.adaptive is not None else self.bank
@@ -240,7 +224,7 @@ class ArrayTracker:
                 result = self.bank.step(z_mm, dt_s)
             reacquire = self.gate is not None and self.gate.reacquire
             if reacquire and self.adaptive is not None and result.initialised.any():
-                result = self._seed(result)
+                result = seed_started(self.adaptive, result)
             used = (result.updated | result.initialised).tolist()
             self._coasted = [
                 not hit or (gap and not took)
@@ -287,6 +271,8 @@ class ArrayTracker:
         )
         if any(verdict.restart.tolist()):
             self.reset(verdict.restart)
+        if self.fusion is not None:
+            return self.fusion.result(z_mm, dt_s, result, verdict, moving, self.adaptive, self.bank)
         return TrackResult(
             position_mm=verdict.position_mm,
             velocity_mm_s=verdict.velocity_mm_s,
@@ -348,30 +334,6 @@ class ArrayTracker:
         others = np.array([hit and i != row for i, hit in enumerate(seen)])
         return self.vouch.judge(z_mm, row, others, predicted_mm)
 
-    def _seed(self, result: StepResult) -> StepResult:
-        """Filters that started on this frame take the rigid motion of the others.
-
-        The others are the output bank's fiducials that took a measurement on this
-        frame; their posterior velocities and accelerations, fitted as a rigid motion,
-        give the velocity and acceleration at the started fiducial's measurement. With
-        no such other fiducial a filter starts at rest, as the paper's does. Only the
-        motion-adaptive filter's moving banks are seeded (``MotionAdaptiveFilter.seed``).
-        """
-        assert self.adaptive is not None
-        others = result.updated
-        if not others.any():
-            return result
-        x = self._output_bank().x
-        rows, v, a = rigid_seeds(
-            result.position_mm, result.velocity_mm_s, x[:, :, 2], others, result.initialised
-        )
-        self.adaptive.seed(rows, v, a)
-        if not self.adaptive.moving:
-            return result  # the output is the still bank, which is not seeded
-        velocity = result.velocity_mm_s.copy()
-        velocity[rows] = v
-        return result._replace(velocity_mm_s=velocity)
-
     def _usual_step(self, z_mm: FloatArray, dt_s: float) -> StepResult | None:
         """The usual frame's filter step, or None if this frame needs the gate's verdict.
 
@@ -421,22 +383,7 @@ class ArrayTracker:
                 self._born[i] = self._trust_born[i] = frame
             if updated[i] or started[i]:  # a filter that starts takes its measurement
                 self._last_used[i] = frame
-        # The precedence of the codes: lost, then rejected, then init, then updated.
-        return np.array(
-            [
-                LOST
-                if not live_rows[i]
-                else REJECTED
-                if rejected[i]
-                else INIT
-                if started[i]
-                else TRACKING
-                if updated[i]
-                else COASTING
-                for i in range(self.n)
-            ],
-            dtype=np.int8,
-        )
+        return status_codes(live_rows, rejected, started, updated)
 
 
 def _within(nis: list[float], level: float) -> bool:

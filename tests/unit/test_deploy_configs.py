@@ -37,4 +37,4 @@ def test_paper_yaml_is_exactly_the_paper() -> None:
     assert f.model == "paper" and f.q == 1e-6
     assert f.r_mm2 == pytest.approx((0.15**2, 0.15**2, 0.21**2), rel=1e-12)
     assert f.p0_diag == (1.0, 1.0, 1.0)
-    assert not f.gate_on and not f.occlusion_on
+    assert not f.gate_on and not f.occlusion_on and not f.fusion_on

@@ -1,0 +1,97 @@
+"""The tracker's rigid fusion: one frame's fused pose published beside the own filters.
+
+``ArrayFusion`` sits after the array judge (``tracker.ArrayTracker.step``): it feeds
+``rigid_fusion.RigidFusion`` the frame's gated measurements of the fiducials the judge
+trusts, and returns the frame's ``TrackResult`` with ``position_mm`` (and velocity,
+1-σ) the fused pose's placements and the judge's own estimates in ``own_position_mm``
+and ``own_std_mm``. Except:
+
+* a covered (occluded) fiducial keeps its own estimate: the judge's, anchored or
+  rebuilt, which the occlusion tests and their alerts are about;
+* while the motion-adaptive filter's fast bank is the output (past the pose's moving
+  model: a flick, a fall), every fiducial keeps its own estimate (the fast filters).
+
+Units: mm, mm/s, s.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .adaptive import MotionAdaptiveFilter
+from .array_judge import Judgement
+from .groups import UNINITIALISED
+from .kalman import FilterBank, StepResult
+from .rigid_fusion import FilterState, PoseModels, RigidFusion, published
+from .track_result import TrackResult
+
+FloatArray = NDArray[np.float64]
+
+
+class ArrayFusion:
+    """The fused pose of one tracker's array (see the module doc).
+
+    Args:
+        geometry_mm: the fiducials in the array's frame, rows in the tracker's order,
+            (N, 3) mm.
+        models: the pose models and their chain.
+        r_mm2: measurement variance per tracker axis, (3,) mm².
+    """
+
+    def __init__(self, geometry_mm: FloatArray, models: PoseModels, r_mm2: FloatArray) -> None:
+        self.fusion = RigidFusion(geometry_mm, models, r_mm2)
+
+    def result(
+        self,
+        z_mm: FloatArray,
+        dt_s: float,
+        step: StepResult,
+        verdict: Judgement,
+        moving: bool,
+        adaptive: MotionAdaptiveFilter | None,
+        bank: FilterBank,
+    ) -> TrackResult:
+        """The frame's result: ``z_mm`` (N, 3) mm are the measurements after the spike
+        gate (NaN where unseen or rejected), ``step`` the filters' step, ``verdict`` the
+        judge's; ``adaptive`` the motion-adaptive filter or None (then ``bank`` is the
+        only bank)."""
+        rows = verdict.trusted & np.isfinite(z_mm).all(axis=1)
+        # The pose models start where the still and moving filters are.
+        banks = (adaptive.still, adaptive.moving_bank) if adaptive else (bank, bank)
+        fused = self.fusion.step(
+            z_mm,
+            rows,
+            dt_s,
+            adaptive is not None and adaptive.waiting_still,
+            lambda j: filter_state(banks[j]),
+        )
+        position, velocity, std = verdict.position_mm, verdict.velocity_mm_s, verdict.std_mm
+        use = fused is not None and not (adaptive is not None and adaptive.fast)
+        if fused is not None and use:
+            position, velocity, std = published(fused, (position, velocity, std), verdict.occluded)
+        return TrackResult(
+            position_mm=position,
+            velocity_mm_s=velocity,
+            std_mm=std,
+            nis=step.nis,
+            status=verdict.status,
+            occluded=verdict.occluded,
+            occlusion_shift_mm=verdict.occlusion_shift_mm,
+            pose=verdict.pose,
+            geometry_alarm=verdict.geometry_alarm,
+            moving=moving,
+            own_position_mm=verdict.position_mm,
+            own_std_mm=verdict.std_mm,
+            fused=use,
+            moving_probability=fused.moving if fused is not None else float("nan"),
+        )
+
+
+def filter_state(bank: FilterBank) -> FilterState:
+    """``bank``'s estimates and per-row covariances, for a pose model to start from."""
+    group = bank.groups.group
+    live = group != UNINITIALISED
+    pg = bank.groups.pg
+    p_axes = pg[np.where(live, group, 0)] if pg.shape[0] else np.zeros((bank.n, 3, 3, 3))
+    return FilterState(bank.x.copy(), p_axes, live)
