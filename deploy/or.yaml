@@ -134,14 +134,20 @@ filter:
     # estimate. false = every fiducial's own estimate, as before. Default true.
     enabled: true
     # The moving pose model: white jerk on the array's centroid, mm²/s⁵ (the still
-    # pose model is `q`'s made rigid). Default 3.0e4.
-    moving_q_jerk_mm2_s5: 3.0e4
-    # The moving model's rotation noise, in units of its centroid's. Default 0.5.
-    rotation_share: 0.5
+    # pose model is `q`'s made rigid). Default 1.5e5.
+    moving_q_jerk_mm2_s5: 1.5e5
+    # The moving model's rotation noise, in units of its centroid's. Default 0.1.
+    rotation_share: 0.1
     # Probability per frame that a still array starts moving. Default 1.0e-4.
     to_moving: 1.0e-4
     # Probability per frame that a moving array stops. Default 1.0e-2.
     to_still: 1.0e-2
+    # A frame whose fused positions are farther from a seen fiducial's own estimate
+    # than this (Σ d²/σ² over the axes, χ²-like, in the own estimate's σ), and farther
+    # from the measurements than the own estimates are, publishes the own estimates
+    # and the pose restarts from the filters (motion past the pose's model).
+    # Default 12.0.
+    consistency_level: 12.0
 
 alerts:
   # Frames a fiducial seen before may be absent before `missing` is raised. Default 2.

@@ -59,6 +59,7 @@ def _fusion(config: FilterConfig, n: int) -> PoseModels:
         rotation_share=f.rotation_share,
         to_moving=f.to_moving,
         to_still=f.to_still,
+        consistency_level=f.consistency_level,
     )
     return PoseModels.of(
         process_noise(config), n, settings, config.p0_diag, config.adaptive.moving_p0_diag

@@ -136,6 +136,9 @@ class FusionConfig(_Section):
     is white jerk with ``moving_q_jerk_mm2_s5`` on the array's centroid and
     ``rotation_share`` of it on its rotation. ``to_moving``/``to_still`` are the
     probabilities per frame that a still array starts moving and a moving one stops.
+    A frame whose fused placements stray from the own estimates past
+    ``consistency_level`` (χ²-like, in the own estimates' variance) and from the
+    measurements more than they do publishes the own estimates.
     """
 
     enabled: bool = core.FusionSettings.enabled
@@ -143,6 +146,7 @@ class FusionConfig(_Section):
     rotation_share: PositiveFloat = core.FusionSettings.rotation_share
     to_moving: float = Field(core.FusionSettings.to_moving, gt=0, lt=1)
     to_still: float = Field(core.FusionSettings.to_still, gt=0, lt=1)
+    consistency_level: PositiveFloat = core.FusionSettings.consistency_level
 
 
 class FilterConfig(_Section):

@@ -4,11 +4,13 @@ With ``--connect``/``--listen`` it looks there for a running kf-service (a livel
 token on ``{prefix}/service/*``, 1 s) and uses it; without them, or if none answers, it
 never goes looking on the network (the theatre's own service must not receive simulated
 frames) and starts its own on loopback (built-in defaults, which equal
-``deploy/or.yaml``, with scouting off and metrics on a free port), streams the
-``paper`` scenario with truth, prints a live line per second, and ends with the
-paper's table computed from the filtered frames that came back, next to the paper's
-printed values. The service it started is stopped by PID (SIGTERM, ≤ 5 s) on the way
-out, whatever happened. Exit 0 when the run completes, 1 when the service does not
+``deploy/or.yaml``, with scouting off, metrics on a free port and the paper array's
+geometry, so that its pose is fused), streams the ``paper`` scenario with truth, prints
+a live line per second, and ends with the paper's table computed from the filtered
+frames that came back, next to the paper's printed values; where the service fused the
+pose, the same table again for each fiducial's own filter (``FilteredFrame.own``).
+The service it started is stopped by PID (SIGTERM, ≤ 5 s) on the way out, whatever
+happened. Exit 0 when the run completes, 1 when the service does not
 come up within ``START_TIMEOUT_S`` (its stderr is printed).
 """
 
@@ -41,7 +43,7 @@ from ..analysis import error_table
 from .cli import build_scenarios
 from .publish import Message, pace, scenario_messages, scenario_publishers
 from .scenarios.base import Scenario
-from .scenarios.paper import BURN_IN_FRAMES, PAPER_TABLE
+from .scenarios.paper import BURN_IN_FRAMES, PAPER_FIDUCIALS_MM, PAPER_TABLE
 
 START_TIMEOUT_S = 10.0
 STOP_TIMEOUT_S = 5.0
@@ -102,6 +104,15 @@ class StartedService:
         return self.proc.returncode
 
 
+def paper_array_yaml(name: str = "array0") -> str:
+    """The ``arrays:`` section naming the paper's four fiducials (ids 1-4, mm)."""
+    rows = "".join(
+        f"      {fid}: [{x!r}, {y!r}, {z!r}]\n"
+        for fid, (x, y, z) in enumerate(PAPER_FIDUCIALS_MM.tolist(), start=1)
+    )
+    return f"arrays:\n  - name: {name}\n    fiducials:\n{rows}"
+
+
 @contextmanager
 def started_service(prefix: str, workdir: Path) -> Iterator[StartedService]:
     """Start kf-service on loopback and wait until its liveliness token is visible.
@@ -111,9 +122,11 @@ def started_service(prefix: str, workdir: Path) -> Iterator[StartedService]:
     """
     port, metrics_port = free_port(), free_port()
     config = workdir / "demo.yaml"
-    # Built-in defaults, kept off the site network: no scouting, metrics on loopback.
+    # Built-in defaults, kept off the site network: no scouting, metrics on loopback;
+    # and the paper array's geometry, so that its pose is fused (``filter.fusion``).
     config.write_text(
         f"zenoh:\n  prefix: {prefix}\n  multicast_scouting: false\nmetrics:\n  bind: 127.0.0.1\n"
+        + paper_array_yaml()
     )
     log_path = workdir / "kf-service.log"
     instance = f"demo{port}"
@@ -196,6 +209,9 @@ class Collector:
 
     def __init__(self, scenario: Scenario) -> None:
         self.filtered_mm = np.full_like(scenario.truth_mm, np.nan)
+        #: Each fiducial's own estimate where the service fused the array's pose
+        #: (``FilteredFrame.own``), NaN elsewhere.
+        self.own_mm = np.full_like(scenario.truth_mm, np.nan)
         self.column = {int(fid): i for i, fid in enumerate(scenario.fiducial_ids)}
         self.alerts: list[str] = []
         self.undecodable = 0
@@ -232,6 +248,10 @@ class Collector:
                     column = self.column.get(fiducial.id)
                     if column is not None and fiducial.xyz is not None:
                         self.filtered_mm[frame.seq, column] = fiducial.xyz
+                for own in frame.own or ():
+                    column = self.column.get(own.id)
+                    if column is not None and own.xyz is not None:
+                        self.own_mm[frame.seq, column] = own.xyz
         self._decoded_filtered = end
         end = len(self._alerts)
         for payload in self._alerts[self._decoded_alerts : end]:
@@ -379,8 +399,13 @@ def stream(bus: Bus, args: argparse.Namespace, stop: Callable[[], bool]) -> int:
         print(f"  alert: {alert}")
     if collector.undecodable:
         print(f"  {collector.undecodable} messages did not decode")
-    print("\nThe paper's table for this run (MSE against truth):")
+    fused = bool(np.isfinite(collector.own_mm).any())
+    what = "the fused pose's positions" if fused else "the filtered positions"
+    print(f"\nThe paper's table for this run (MSE against truth), {what}:")
     print(paper_table(scenario, collector.filtered_mm), flush=True)
+    if fused:
+        print("\nThe same for each fiducial's own filter (FilteredFrame.own):")
+        print(paper_table(scenario, collector.own_mm), flush=True)
     return 0
 
 

@@ -9,7 +9,13 @@ and ``own_std_mm``. Except:
 * a covered (occluded) fiducial keeps its own estimate: the judge's, anchored or
   rebuilt, which the occlusion tests and their alerts are about;
 * while the motion-adaptive filter's fast bank is the output (past the pose's moving
-  model: a flick, a fall), every fiducial keeps its own estimate (the fast filters).
+  model: a flick, a fall), every fiducial keeps its own estimate (the fast filters),
+  and the pose starts again from the filters afterwards;
+* on a frame where a fused placement is farther from the own estimate of a fiducial
+  seen on it than ``FusionSettings.consistency_level`` (in the own
+  estimate's σ), the pose lags what the own filters follow (motion past its moving
+  model, a return from dropouts it coasted through): the frame publishes the own
+  estimates and the pose starts again from the filters on the next.
 
 Units: mm, mm/s, s.
 """
@@ -27,6 +33,7 @@ from .rigid_fusion import FilterState, PoseModels, RigidFusion, published
 from .track_result import TrackResult
 
 FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
 
 
 class ArrayFusion:
@@ -41,6 +48,7 @@ class ArrayFusion:
 
     def __init__(self, geometry_mm: FloatArray, models: PoseModels, r_mm2: FloatArray) -> None:
         self.fusion = RigidFusion(geometry_mm, models, r_mm2)
+        self._level = models.chain.consistency_level
 
     def result(
         self,
@@ -56,7 +64,7 @@ class ArrayFusion:
         gate (NaN where unseen or rejected), ``step`` the filters' step, ``verdict`` the
         judge's; ``adaptive`` the motion-adaptive filter or None (then ``bank`` is the
         only bank)."""
-        rows = verdict.trusted & np.isfinite(z_mm).all(axis=1)
+        rows = np.isfinite(z_mm).all(axis=1) & ~verdict.occluded
         # The pose models start where the still and moving filters are.
         banks = (adaptive.still, adaptive.moving_bank) if adaptive else (bank, bank)
         fused = self.fusion.step(
@@ -68,6 +76,11 @@ class ArrayFusion:
         )
         position, velocity, std = verdict.position_mm, verdict.velocity_mm_s, verdict.std_mm
         use = fused is not None and not (adaptive is not None and adaptive.fast)
+        seen = np.isfinite(z_mm).all(axis=1)
+        if fused is not None and use and self._lags(fused.position_mm, verdict, z_mm, seen):
+            use = False
+        if fused is not None and not use:
+            self.fusion.stop()  # it starts again from the filters
         if fused is not None and use:
             position, velocity, std = published(fused, (position, velocity, std), verdict.occluded)
         return TrackResult(
@@ -86,6 +99,22 @@ class ArrayFusion:
             fused=use,
             moving_probability=fused.moving if fused is not None else float("nan"),
         )
+
+    def _lags(
+        self, fused_mm: FloatArray, verdict: Judgement, z_mm: FloatArray, seen: BoolArray
+    ) -> bool:
+        """Whether the fused pose lags what the own filters follow on this frame: some
+        fused placement of a ``seen`` (N,) fiducial is beyond the consistency level of
+        its own estimate (``verdict``'s, in that estimate's variance), and the fused
+        placements are farther from the measurements ``z_mm`` (N, 3) than the own
+        estimates are (at a reach's onset the still filters lag, not the pose)."""
+        own = verdict.position_mm[seen]
+        fused = fused_mm[seen]
+        d = fused - own
+        if not bool(((d * d / verdict.std_mm[seen] ** 2).sum(axis=1) > self._level).any()):
+            return False
+        z = z_mm[seen]
+        return float(((z - fused) ** 2).sum()) > float(((z - own) ** 2).sum())
 
 
 def filter_state(bank: FilterBank) -> FilterState:

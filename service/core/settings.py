@@ -172,13 +172,19 @@ class FusionSettings:
         wake_above: ... until its probability rises above this (a hysteresis: a start
             costs more than a step).
         floor: no model's probability falls below this (so that either can return).
+        consistency_level: a fused placement farther from its fiducial's own estimate
+            than this (``Σ_axes d²/σ_own²``, χ²-like, 3 dof) on a fiducial that measured
+            the pose means the pose lags what the own filters follow (motion past its
+            moving model, a return from a gap): the frame publishes the own estimates
+            and the pose starts again from the filters.
     """
 
     enabled: bool = True
-    moving_q_jerk_mm2_s5: float = 3e4
-    rotation_share: float = 0.5
+    moving_q_jerk_mm2_s5: float = 1.5e5
+    rotation_share: float = 0.1
     to_moving: float = 1e-4
     to_still: float = 1e-2
     copy_below: float = 1e-3
     wake_above: float = 1e-2
     floor: float = 1e-9
+    consistency_level: float = 12.0

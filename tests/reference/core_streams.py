@@ -50,6 +50,8 @@ from kf_service.config import ArrayConfig, FilterConfig, ServiceConfig
 from kf_service.core import FilterBank, FilterCache
 from kf_service.core.adaptive import SwitchSettings
 from kf_service.core.noise import PaperNoise, WhiteJerkNoise
+from kf_service.core.rigid_fusion import PoseModels
+from kf_service.core.settings import FusionSettings
 from kf_service.core.tracker import ArrayTracker, GateSettings, GeometrySettings, TrackResult
 from kf_service.pipeline import ArrayPipeline, FrameOutcome
 
@@ -176,6 +178,8 @@ def core_tracker(stream: Stream, scenario: Scenario, cache: FilterCache) -> Arra
     geometry = GeometrySettings(geometry_mm=scenario.geometry_mm) if stream.geometry else None
     if stream.model == "paper":
         return ArrayTracker(n, PaperNoise(1e-6), R_MM2, P0_DIAG, geometry=geometry, cache=cache)
+    # The rigid fusion (on by default where the occlusion tests run: not the paper's).
+    fusion = PoseModels.of(PaperNoise(1e-6), n, FusionSettings()) if stream.geometry else None
     if stream.model == "white_jerk":
         return ArrayTracker(
             n,
@@ -185,6 +189,9 @@ def core_tracker(stream: Stream, scenario: Scenario, cache: FilterCache) -> Arra
             gate=GateSettings(),
             geometry=geometry,
             cache=cache,
+            fusion=PoseModels.of(WhiteJerkNoise(1e4), n, FusionSettings())
+            if stream.geometry
+            else None,
         )
     return ArrayTracker(
         n,
@@ -197,6 +204,7 @@ def core_tracker(stream: Stream, scenario: Scenario, cache: FilterCache) -> Arra
         gate=GateSettings(),
         geometry=geometry,
         cache=cache,
+        fusion=fusion,
     )
 
 
@@ -221,6 +229,11 @@ def digest_result(digest: Digest, result: TrackResult) -> None:
         digest.array(pose.used)
     digest.value(bool(result.geometry_alarm))
     digest.value(bool(result.moving))
+    if result.own_position_mm is not None:  # the rigid fusion's (none before it)
+        digest.array(result.own_position_mm)
+        digest.array(result.own_std_mm)
+        digest.value(bool(result.fused))
+        digest.value(float(result.moving_probability))
 
 
 def run_tracker(stream: Stream, scenario: Scenario) -> list[str]:
@@ -271,6 +284,8 @@ def digest_outcome(digest: Digest, outcome: FrameOutcome) -> None:
         digest.value(
             None if pose is None else (pose.R, pose.t, pose.fre_mm, tuple(pose.fiducials_used))
         )
+        for own in frame.own or ():  # the rigid fusion's (none before it)
+            digest.value((own.id, own.xyz, own.std))
     for alert in outcome.alerts:
         digest.value(
             (alert.seq, alert.t_ns, alert.kind, alert.active, alert.fiducial, alert.severity)

@@ -6,9 +6,14 @@ import msgspec
 import pytest
 
 from kf_service.wire import (
+    FILTERED_DECODER,
     RAW_DECODER,
+    FilteredFiducial,
+    FilteredFrame,
     KeyExpressionError,
+    OwnEstimate,
     alert_key,
+    encode,
     parse_stream_key,
     stream_key,
 )
@@ -60,3 +65,17 @@ def test_unknown_fields_are_ignored_and_v_defaults_to_1() -> None:
 def test_wrong_shapes_do_not_decode(payload: bytes) -> None:
     with pytest.raises(msgspec.DecodeError):
         RAW_DECODER.decode(payload)
+
+
+def test_filtered_frames_carry_the_own_estimates_beside_the_fused_ones() -> None:
+    fused = FilteredFiducial(1, (1.0, 2.0, 3.0), (0.0, 0.0, 0.0), (0.01, 0.01, 0.02), "tracking")
+    frame = FilteredFrame(
+        seq=5, t_ns=10, t_pub_ns=11, fiducials=[fused],
+        own=[OwnEstimate(1, (1.004, 2.0, 2.99), (0.02, 0.02, 0.03))],
+    )  # fmt: skip
+    decoded = FILTERED_DECODER.decode(encode(frame))
+    assert decoded == frame and decoded.own is not None
+    assert decoded.own[0].xyz == (1.004, 2.0, 2.99)
+    # A payload without the field (an older service, or no fusion) decodes to None.
+    older = b'{"seq": 5, "t_ns": 10, "t_pub_ns": 11, "fiducials": [], "pose": null, "v": 1}'
+    assert FILTERED_DECODER.decode(older).own is None
