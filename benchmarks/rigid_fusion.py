@@ -107,6 +107,17 @@ def paper_rows(n_seeds: int) -> tuple[list[str], dict[str, FloatArray]]:
             f"paper data, {name:<18} mean of 24 cell medians {med.mean():.3e} mm², "
             f"of the 12 MSE {med[0].mean():.3e}, worst cell {med.max():.3e}"
         )
+    unfused, floor_cells, fused = (
+        medians[k] for k in ("or.yaml unfused", "Kabsch of unfused", "or.yaml fused")
+    )
+    for m, measure in enumerate(("MSE", "error variance")):
+        lines.append(f"  {measure} medians, mm²: cell, unfused, Kabsch of unfused, fused, ratio")
+        for f in range(4):
+            for a, axis in enumerate("XYZ"):
+                lines.append(
+                    f"    {f + 1} {axis}  {unfused[m, f, a]:.3e}  {floor_cells[m, f, a]:.3e}  "
+                    f"{fused[m, f, a]:.3e}  {fused[m, f, a] / unfused[m, f, a]:.3f}"
+                )
     ratio = medians["or.yaml fused"] / medians["or.yaml unfused"]
     floor = medians["or.yaml fused"] / medians["Kabsch of unfused"]
     lines.append(
@@ -149,12 +160,14 @@ def main() -> None:
     lines, medians = paper_rows(args.seeds)
     lines += held_rows(args.held_seeds, args.held_s)
     fused, unfused = medians["or.yaml fused"], medians["or.yaml unfused"]
-    worse = int((fused > unfused).sum())
-    lines.append(
-        f"target: paper mean ≤ 3.5e-4 mm²: {fused.mean():.3e} "
-        f"({'met' if fused.mean() <= 3.5e-4 else 'not met'}); cells worse than unfused: "
-        f"{worse} of 24 ({'met' if worse == 0 else 'not met'})"
-    )
+    for m, measure in enumerate(("the 12 MSE", "the 24 (MSE and error variance)")):
+        cells_f, cells_u = (fused[0], unfused[0]) if m == 0 else (fused, unfused)
+        worse = int((cells_f > cells_u).sum())
+        lines.append(
+            f"target, {measure}: mean ≤ 3.5e-4 mm²: {cells_f.mean():.3e} "
+            f"({'met' if cells_f.mean() <= 3.5e-4 else 'not met'}); cells worse than "
+            f"unfused: {worse} ({'met' if worse == 0 else 'not met'})"
+        )
     print(f"rigid fusion, issue 15 ({time.perf_counter() - t0:.0f} s)")
     for line in lines:
         print(line)

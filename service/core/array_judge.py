@@ -68,8 +68,7 @@ class Judgement(NamedTuple):
     """The judge's answer: published values (reconstructed rows replaced) and verdicts.
 
     ``restart`` marks fiducials whose cover just came off: their filters followed the
-    shifted point and must be restarted by the tracker. ``trusted`` marks the fiducials
-    the pose is fitted to (the rigid fusion's rows, ``rigid_fusion``), read-only.
+    shifted point and must be restarted by the tracker.
     """
 
     position_mm: FloatArray
@@ -81,7 +80,6 @@ class Judgement(NamedTuple):
     pose: PoseEstimate | None
     geometry_alarm: bool
     restart: BoolArray
-    trusted: BoolArray
 
 
 class ArrayJudge:
@@ -139,5 +137,5 @@ class ArrayJudge:
         )
         return Judgement(
             position, velocity, std, status, occluded, shift, pose,
-            rebuilder.geometry_alarm(fit), restart, trusted,
+            rebuilder.geometry_alarm(fit), restart,
         )  # fmt: skip

@@ -1,10 +1,11 @@
 """The tracker's rigid fusion: one frame's fused pose published beside the own filters.
 
 ``ArrayFusion`` sits after the array judge (``tracker.ArrayTracker.step``): it feeds
-``rigid_fusion.RigidFusion`` the frame's gated measurements of the fiducials the judge
-trusts, and returns the frame's ``TrackResult`` with ``position_mm`` (and velocity,
-1-σ) the fused pose's placements and the judge's own estimates in ``own_position_mm``
-and ``own_std_mm``. Except:
+``rigid_fusion.RigidFusion`` the frame's gated measurements of every seen fiducial the
+judge does not hold covered (one back from a gap measures the pose well, though its own
+filter is young and the judge does not trust it yet), and returns the frame's
+``TrackResult`` with ``position_mm`` (and velocity, 1-σ) the fused pose's placements
+and the judge's own estimates in ``own_position_mm`` and ``own_std_mm``. Except:
 
 * a covered (occluded) fiducial keeps its own estimate: the judge's, anchored or
   rebuilt, which the occlusion tests and their alerts are about;
@@ -12,15 +13,19 @@ and ``own_std_mm``. Except:
   model: a flick, a fall), every fiducial keeps its own estimate (the fast filters),
   and the pose starts again from the filters afterwards;
 * on a frame where a fused placement is farther from the own estimate of a fiducial
-  seen on it than ``FusionSettings.consistency_level`` (in the own
-  estimate's σ), the pose lags what the own filters follow (motion past its moving
-  model, a return from dropouts it coasted through): the frame publishes the own
-  estimates and the pose starts again from the filters on the next.
+  seen on it than ``FusionSettings.consistency_level`` (in the own estimate's σ), and
+  the fused placements are farther from the measurements than the own estimates, the
+  pose lags what the own filters follow (motion past its moving model, a return from
+  dropouts it coasted through): the frame publishes the own estimates and the pose
+  starts again from the filters on the next. (At a reach's onset it is the still
+  filters that lag, and the fused pose stays.)
 
 Units: mm, mm/s, s.
 """
 
 from __future__ import annotations
+
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -64,7 +69,10 @@ class ArrayFusion:
         gate (NaN where unseen or rejected), ``step`` the filters' step, ``verdict`` the
         judge's; ``adaptive`` the motion-adaptive filter or None (then ``bank`` is the
         only bank)."""
-        rows = np.isfinite(z_mm).all(axis=1) & ~verdict.occluded
+        seen = cast(BoolArray, np.isfinite(z_mm).all(axis=1))
+        # The pose is measured by every seen fiducial not judged covered: a fiducial
+        # back from a gap measures it well though its own filter is still young.
+        rows = seen & ~verdict.occluded
         # The pose models start where the still and moving filters are.
         banks = (adaptive.still, adaptive.moving_bank) if adaptive else (bank, bank)
         fused = self.fusion.step(
@@ -76,7 +84,6 @@ class ArrayFusion:
         )
         position, velocity, std = verdict.position_mm, verdict.velocity_mm_s, verdict.std_mm
         use = fused is not None and not (adaptive is not None and adaptive.fast)
-        seen = np.isfinite(z_mm).all(axis=1)
         if fused is not None and use and self._lags(fused.position_mm, verdict, z_mm, seen):
             use = False
         if fused is not None and not use:

@@ -267,11 +267,6 @@ class PoseFilter:
         x = self._x
         return [x[0][0], x[1][0], x[2][0]]
 
-    @property
-    def x(self) -> FloatArray:
-        """The state per degree of freedom, ``[p, v, a]``, (6, 3)."""
-        return np.array(self._x)
-
     def placement(self) -> tuple[list[Vec3], list[Vec3], list[Vec3]]:
         """``positions``, ``velocities`` and ``variances`` in one pass."""
         x, rotation = self._x, self._rotation

@@ -1,10 +1,10 @@
 """The published position of an array with known geometry: its filtered rigid pose.
 
 ``RigidFusion`` runs two ``pose_filter.PoseFilter`` models of the array's pose, fed by
-the raw measurements of the fiducials the array judge trusts, and places every fiducial
-where the pose puts it. Each fiducial's own filter (``kalman.FilterBank``) keeps running
-and is published beside it; the spike gate, the occlusion tests and the motion switch
-keep working on those.
+the raw measurements of the fiducials it is given (``fusion_step``: every seen one not
+judged covered), and places every fiducial where the pose puts it. Each fiducial's own
+filter (``kalman.FilterBank``) keeps running and is published beside it; the spike
+gate, the occlusion tests and the motion switch keep working on those.
 
 * **Still**: the still bank's model (the paper's ``Q = q·I`` per fiducial) made rigid,
   ``RigidNoise(noise)``: the per-fiducial noise and ``P0``, independent from fiducial to
