@@ -68,7 +68,8 @@ class Judgement(NamedTuple):
     """The judge's answer: published values (reconstructed rows replaced) and verdicts.
 
     ``restart`` marks fiducials whose cover just came off: their filters followed the
-    shifted point and must be restarted by the tracker.
+    shifted point and must be restarted by the tracker. ``trusted`` marks the fiducials
+    the pose is fitted to (read-only): the filters the rigid fusion may start from.
     """
 
     position_mm: FloatArray
@@ -80,6 +81,7 @@ class Judgement(NamedTuple):
     pose: PoseEstimate | None
     geometry_alarm: bool
     restart: BoolArray
+    trusted: BoolArray
 
 
 class ArrayJudge:
@@ -137,5 +139,5 @@ class ArrayJudge:
         )
         return Judgement(
             position, velocity, std, status, occluded, shift, pose,
-            rebuilder.geometry_alarm(fit), restart,
+            rebuilder.geometry_alarm(fit), restart, trusted,
         )  # fmt: skip

@@ -7,13 +7,15 @@ filter is young and the judge does not trust it yet), and returns the frame's
 ``TrackResult`` with ``position_mm`` (and velocity, 1-σ) the fused pose's placements
 and the judge's own estimates in ``own_position_mm`` and ``own_std_mm``. Except:
 
+* for ``FusionSettings.warm_up_frames`` after the pose (re)started, every fiducial
+  keeps its own estimate;
 * a covered (occluded) fiducial keeps its own estimate: the judge's, anchored or
   rebuilt, which the occlusion tests and their alerts are about;
 * while the motion-adaptive filter's fast bank is the output (past the pose's moving
   model: a flick, a fall), every fiducial keeps its own estimate (the fast filters),
   and the pose starts again from the filters afterwards;
 * on a frame where a fused placement is farther from the own estimate of a fiducial
-  seen on it than ``FusionSettings.consistency_level`` (in the own estimate's σ), and
+  that measured it than ``FusionSettings.consistency_level`` (in the own estimate's σ), and
   the fused placements are farther from the measurements than the own estimates, the
   pose lags what the own filters follow (motion past its moving model, a return from
   dropouts it coasted through): the frame publishes the own estimates and the pose
@@ -54,6 +56,9 @@ class ArrayFusion:
     def __init__(self, geometry_mm: FloatArray, models: PoseModels, r_mm2: FloatArray) -> None:
         self.fusion = RigidFusion(geometry_mm, models, r_mm2)
         self._level = models.chain.consistency_level
+        self._warm_up = models.chain.warm_up_frames
+        # Frames since the pose (re)started.
+        self._age = 0
 
     def result(
         self,
@@ -75,19 +80,22 @@ class ArrayFusion:
         rows = seen & ~verdict.occluded
         # The pose models start where the still and moving filters are.
         banks = (adaptive.still, adaptive.moving_bank) if adaptive else (bank, bank)
+        was_started = self.fusion.started
         fused = self.fusion.step(
             z_mm,
             rows,
             dt_s,
             adaptive is not None and adaptive.waiting_still,
-            lambda j: filter_state(banks[j]),
+            lambda j: filter_state(banks[j], verdict.trusted),
         )
         position, velocity, std = verdict.position_mm, verdict.velocity_mm_s, verdict.std_mm
-        use = fused is not None and not (adaptive is not None and adaptive.fast)
-        if fused is not None and use and self._lags(fused.position_mm, verdict, z_mm, seen):
-            use = False
-        if fused is not None and not use:
+        self._age = self._age + 1 if was_started else 0
+        fast = adaptive is not None and adaptive.fast
+        use = fused is not None and self._age >= self._warm_up and not fast
+        lags = use and self._lags(fused.position_mm, verdict, z_mm, rows)  # type: ignore[union-attr]
+        if fused is not None and (fast or lags):
             self.fusion.stop()  # it starts again from the filters
+            use = False
         if fused is not None and use:
             position, velocity, std = published(fused, (position, velocity, std), verdict.occluded)
         return TrackResult(
@@ -108,26 +116,28 @@ class ArrayFusion:
         )
 
     def _lags(
-        self, fused_mm: FloatArray, verdict: Judgement, z_mm: FloatArray, seen: BoolArray
+        self, fused_mm: FloatArray, verdict: Judgement, z_mm: FloatArray, rows: BoolArray
     ) -> bool:
         """Whether the fused pose lags what the own filters follow on this frame: some
-        fused placement of a ``seen`` (N,) fiducial is beyond the consistency level of
-        its own estimate (``verdict``'s, in that estimate's variance), and the fused
-        placements are farther from the measurements ``z_mm`` (N, 3) than the own
-        estimates are (at a reach's onset the still filters lag, not the pose)."""
-        own = verdict.position_mm[seen]
-        fused = fused_mm[seen]
+        fused placement of a fiducial of ``rows`` (N,: seen, not covered) is beyond the
+        consistency level of its own estimate (``verdict``'s, in that estimate's
+        variance), and the fused placements are farther from the measurements ``z_mm``
+        (N, 3) than the own estimates are (at a reach's onset the still filters lag,
+        not the pose)."""
+        own = verdict.position_mm[rows]
+        fused = fused_mm[rows]
         d = fused - own
-        if not bool(((d * d / verdict.std_mm[seen] ** 2).sum(axis=1) > self._level).any()):
+        if not bool(((d * d / verdict.std_mm[rows] ** 2).sum(axis=1) > self._level).any()):
             return False
-        z = z_mm[seen]
+        z = z_mm[rows]
         return float(((z - fused) ** 2).sum()) > float(((z - own) ** 2).sum())
 
 
-def filter_state(bank: FilterBank) -> FilterState:
-    """``bank``'s estimates and per-row covariances, for a pose model to start from."""
+def filter_state(bank: FilterBank, trusted: BoolArray) -> FilterState:
+    """``bank``'s estimates and per-row covariances, for a pose model to start from: of
+    the ``trusted`` rows (N,: the judge's, whose filters have run long enough)."""
     group = bank.groups.group
-    live = group != UNINITIALISED
+    live = (group != UNINITIALISED) & trusted
     pg = bank.groups.pg
     p_axes = pg[np.where(live, group, 0)] if pg.shape[0] else np.zeros((bank.n, 3, 3, 3))
     return FilterState(bank.x.copy(), p_axes, live)

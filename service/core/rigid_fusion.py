@@ -111,7 +111,8 @@ class FilterState(NamedTuple):
     Attributes:
         x: states, fiducial × axis × ``[p, v, a]``, (N, 3, 3) mm, mm/s, mm/s².
         p_axes: their covariances per axis, (N, 3, 3, 3).
-        live: which rows hold a filter, (N,).
+        live: which rows hold a filter a model may start from, (N,): a filter that has
+            just restarted sits at one measurement with ``P0``, and is left out.
     """
 
     x: FloatArray
@@ -194,10 +195,10 @@ class RigidFusion:
         hold_moving: bool = False,
         sources: Sources | None = None,
     ) -> Fused | None:
-        """One frame: the measurements ``z_mm`` (N, 3) mm of the trusted ``rows`` (N,),
-        finite there; ``hold_moving``: the array is known to be moving; ``sources``:
-        where the models start from (None: from the measurements). None while no pose
-        is tracked."""
+        """One frame: the measurements ``z_mm`` (N, 3) mm of the ``rows`` (N,) that
+        measure the pose, finite there; ``hold_moving``: the array is known to be
+        moving; ``sources``: where the models start from (None: from the measurements).
+        None while no pose is tracked."""
         s = self.settings
         if not self.started:
             if not self._start(z_mm, rows, sources):
@@ -237,14 +238,19 @@ class RigidFusion:
     # -- the models ----------------------------------------------------------------------
 
     def _start(self, z_mm: FloatArray, rows: BoolArray, sources: Sources | None) -> bool:
-        """Start both models (from their filters where they hold every row); False if
-        the rows cannot be fitted."""
+        """Start both models: from their filters' estimates of the ``rows`` they may
+        start from (``FilterState.live``) where those are three at least, else at the
+        fit of the measurements; False if not started. (A pose started from three of
+        four, a thin triangle say, places the fourth as far off as the geometry
+        magnifies their errors, ~0.5 mm on the paper's array, until its measurements
+        have corrected it: ``fusion_step`` publishes it after ``WARM_UP_FRAMES``.)"""
         if int(rows.sum()) < 3:
             return False
         for j, model in enumerate(self._models):
             state = sources(j) if sources is not None else None
-            if state is not None and state.live[rows].all():
-                started = model.start_from(state.x, state.p_axes, rows)
+            from_filters = rows & state.live if state is not None else rows[:0]
+            if state is not None and int(from_filters.sum()) >= 3:
+                started = model.start_from(state.x, state.p_axes, from_filters)
             else:
                 started = model.start(z_mm, rows)
             if not started:

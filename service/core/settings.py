@@ -177,6 +177,9 @@ class FusionSettings:
             the pose means the pose lags what the own filters follow (motion past its
             moving model, a return from a gap): the frame publishes the own estimates
             and the pose starts again from the filters.
+        warm_up_frames: frames a (re)started pose is updated before it is published
+            (started from three filters of four it places the fourth as far off as the
+            geometry magnifies their errors until the fourth's measurements correct it).
     """
 
     enabled: bool = True
@@ -188,3 +191,4 @@ class FusionSettings:
     wake_above: float = 1e-2
     floor: float = 1e-9
     consistency_level: float = 12.0
+    warm_up_frames: int = 10
