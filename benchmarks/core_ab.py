@@ -17,6 +17,9 @@ default ``fast_q_jerk_mm2_s5``. A core that takes a ``FilterCache`` gets one for
 whole run, as a core with a module-global registry of start paths has one.
 
     python benchmarks/core_ab.py e703786         # against the core before issue 14
+    python benchmarks/core_ab.py fcfb8f5         # against the core before the fusion
+
+With geometry, a core that has the rigid fusion runs it (its default since issue 15).
 """
 
 from __future__ import annotations
@@ -75,6 +78,12 @@ def tracker(core: ModuleType, scenario: Scenario, with_geometry: bool, cache: An
         options["fast_noise"] = noise.WhiteJerkNoise(fast_q)
     if with_geometry:
         options["geometry"] = tracking.GeometrySettings(geometry_mm=scenario.geometry_mm)
+        if "fusion" in accepted:  # the rigid fusion, on by default with geometry (issue 15)
+            fusion = importlib.import_module(core.__name__ + ".rigid_fusion")
+            settings = importlib.import_module(core.__name__ + ".settings")
+            options["fusion"] = fusion.PoseModels.of(
+                noise.PaperNoise(1e-6), scenario.raw_mm.shape[1], settings.FusionSettings()
+            )
     if "cache" in accepted and cache is not None:
         options["cache"] = cache
     n = scenario.raw_mm.shape[1]
