@@ -118,6 +118,8 @@ def paper_rows(n_seeds: int) -> tuple[list[str], dict[str, FloatArray]]:
                     f"    {f + 1} {axis}  {unfused[m, f, a]:.3e}  {floor_cells[m, f, a]:.3e}  "
                     f"{fused[m, f, a]:.3e}  {fused[m, f, a] / unfused[m, f, a]:.3f}"
                 )
+    leverage = ", ".join(f"{value:.3f}" for value in z_leverages(paper.PAPER_GEOMETRY_MM))
+    lines.append(f"  z leverages of fiducials 1-4 on the paper's coplanar array: {leverage}")
     ratio = medians["or.yaml fused"] / medians["or.yaml unfused"]
     floor = medians["or.yaml fused"] / medians["Kabsch of unfused"]
     lines.append(
@@ -126,6 +128,17 @@ def paper_rows(n_seeds: int) -> tuple[list[str], dict[str, FloatArray]]:
         f"({n_seeds} seeds)"
     )
     return lines, medians
+
+
+def z_leverages(geometry_mm: FloatArray) -> FloatArray:
+    """Each fiducial's leverage on the pose's out-of-plane numbers (t_z and the two
+    in-plane rotations) for a geometry in the x-y plane: the diagonal of the hat matrix
+    of ``[1, y_i, −x_i]``, (N,). Near 1, a projection onto the rigid motions cannot
+    average that fiducial's z noise."""
+    design = np.column_stack([np.ones(len(geometry_mm)), geometry_mm[:, 1], -geometry_mm[:, 0]])
+    hat = design @ np.linalg.solve(design.T @ design, design.T)
+    leverages: FloatArray = np.diag(hat)
+    return leverages
 
 
 def held_rows(n_seeds: int, duration_s: float) -> list[str]:
