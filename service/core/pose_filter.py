@@ -50,8 +50,6 @@ BoolArray = NDArray[np.bool_]
 #: approximates the coupled one to about 1 %; 1e-9 is far below that.
 FREEZE_RTOL = 1e-9
 
-_IDENTITY: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
-
 
 class PoseStep(NamedTuple):
     """What one step of a ``PoseFilter`` reports.
@@ -104,7 +102,7 @@ class PoseFilter:
         #: Covariance per degree of freedom, (6, 3, 3).
         self.P: FloatArray = np.zeros((DOF, 3, 3))
         # The nominal rotation R̂ (array frame to tracker frame).
-        self._rotation: Mat3 = _IDENTITY
+        self._rotation: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
         self.started = False
         self._dt = math.nan
         self._ad: tuple[float, float] = (math.nan, math.nan)  # Δt, Δt²/2

@@ -69,7 +69,10 @@ def test_demo_starts_a_service_streams_the_paper_and_stops_it() -> None:
     assert int(back.group(1)) - 100 <= int(used.group(1)) <= 300
     assert len(re.findall(r"raw RMS 0\.\d+ mm  filtered RMS 0\.\d+ mm", out)) >= 1
     rows = table_rows(out)
-    assert len(rows) == 12
+    # The demo's own service knows the paper array's geometry: the fused pose's table,
+    # then each fiducial's own filter's (FilteredFrame.own).
+    assert "the fused pose's positions" in out and "each fiducial's own filter" in out
+    assert len(rows) == 24
     for raw, kf, paper_raw, paper_kf in rows:
         assert 1e-2 < raw < 7e-2  # the paper's noise: (0.15, 0.15, 0.21) mm std
         assert kf < raw / 10  # the filter works through the real daemon
