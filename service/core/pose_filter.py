@@ -19,10 +19,12 @@ linear filter never sees a large angle.
 **Why six filters rather than one of eighteen states.** The covariance then depends on
 the interval, the rows in use and the reference orientation of their variances only,
 never on the measured values: it converges and the gain is frozen, as in
-``FilterBank``; and the state's step is a few dozen float operations. The coupled
-18-state filter, the reference of ``tests/unit/test_pose_filter.py``, agrees exactly
-where the coupling vanishes (every fiducial in use, an isotropic ``R``) and closely
-otherwise; its step costs several times the tracker's whole frame.
+``FilterBank``; and the state's step is a few dozen float operations. Where the
+coupling vanishes (every fiducial in use, an isotropic ``R``) the six filters are the
+coupled 18-state one; ``tests/unit/test_rigid_fusion.py`` holds the still model there
+to the paper's filters projected onto the geometry (within 2 % of their error). (The
+stopped first engineer compared it with a coupled 18-state reference; that reference
+was not committed, and its figures are not re-measured here.)
 
 The per-frame path is plain floats (three states of six degrees of freedom; numpy's
 per-call cost would be most of the time); the covariance steps before the gain freezes

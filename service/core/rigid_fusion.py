@@ -23,9 +23,10 @@ gate, the occlusion tests and the motion switch keep working on those.
   (``PoseStep.log_likelihood``); the output is their mixture. Unlike an interacting
   multiple model, the states are not mixed: the still model's covariance is tiny after
   seconds of stillness, and mixing in even 10⁻⁴ of the moving model's on every frame
-  spreads its velocity and acceleration uncertainty into the still one (measured: the
-  paper's cells 1.4–3× worse). Instead, while the still model's probability is below
-  ``copy_below`` it waits as a copy of the moving one: it is not stepped, its
+  spreads its velocity and acceleration uncertainty into the still one (the first
+  engineer's measurement, not re-run: the paper's cells 1.4–3× worse). Instead, while
+  the still model's probability is below ``copy_below`` it waits as a copy of the
+  moving one: it is not stepped, its
   likelihood is the moving model's innovation under the variance a step of its own
   would have, and when its probability rises (the array stops) it starts where the
   moving one is.
@@ -314,7 +315,8 @@ class RigidFusion:
         Only the still model waits. A moving model that waited through stillness, and
         started from the moving filters whenever noise lifted its probability past 1 %
         (tens of times a minute), cost more than it saved and followed the onsets of
-        reaches later (measured: hand-held 0.098 against 0.096 mm RMS).
+        reaches later (the first engineer's measurement, with the first moving model, not
+        re-run: hand-held 0.098 against 0.096 mm RMS).
         """
         s = self.settings
         if self._awake[0]:
