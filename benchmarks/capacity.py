@@ -12,7 +12,9 @@ drops a target once it fails twice in a row; its capacity is the largest N it ca
 
 * ``relay``: ``benchmarks/relay.py``, decode and republish (the baseline);
 * ``service``: ``kf-service`` with ``deploy/or.yaml``'s defaults;
-* ``service+geometry``: the same with every array's geometry configured;
+* ``service+geometry``: the same with every array's geometry configured (the rigid
+  fusion on, as in ``deploy/or.yaml``);
+* ``geometry no fusion``: the same with ``filter.fusion.enabled: false``;
 * ``2 shards``: two ``kf-service`` processes with ``--shard 0/2`` and ``1/2``.
 
     python benchmarks/capacity.py [--duration 4] [--senders 2] [--targets relay,service]
@@ -133,7 +135,9 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=4.0, help="measured seconds per run")
     parser.add_argument("--senders", type=int, default=2, help="sender processes")
     parser.add_argument(
-        "--targets", default="relay,service,service+geometry,2 shards", help="comma-separated"
+        "--targets",
+        default="relay,service,service+geometry,geometry no fusion,2 shards",
+        help="comma-separated",
     )
     args = parser.parse_args()
     chosen = [t.strip() for t in args.targets.split(",")]
@@ -142,6 +146,8 @@ def main() -> int:
     plain.write_text(zenoh_yaml())
     geometry = Path(tempfile.mkstemp(suffix=".yaml")[1])
     geometry.write_text(zenoh_yaml() + geometry_yaml(max(SWEEP)))
+    unfused = Path(tempfile.mkstemp(suffix=".yaml")[1])
+    unfused.write_text(geometry.read_text() + "filter:\n  fusion:\n    enabled: false\n")
 
     def service(name: str, config: Path, *extra: str) -> Target:
         endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -171,6 +177,8 @@ def main() -> int:
                 started[name] = [service(name, plain)]
             elif name == "service+geometry":
                 started[name] = [service(name, geometry)]
+            elif name == "geometry no fusion":
+                started[name] = [service(name, unfused)]
             elif name == "2 shards":
                 started[name] = [service("shard-0", plain, "--shard", "0/2"),
                                  service("shard-1", plain, "--shard", "1/2")]  # fmt: skip
@@ -201,6 +209,7 @@ def main() -> int:
                 target.stop()
         plain.unlink()
         geometry.unlink()
+        unfused.unlink()
     print("\n| target | arrays carried (issue's rule) | ratio to the relay |"
           " carried, late counted as lost | ratio to the relay |")  # fmt: skip
     print("|---|---:|---:|---:|---:|")

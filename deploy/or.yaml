@@ -129,7 +129,7 @@ filter:
     # Rigid fusion, for arrays listed under `arrays` where the occlusion tests run:
     # the array's pose is filtered from its trusted fiducials' measurements and each
     # fiducial's published `xyz` is where that pose places it; its own filter's
-    # estimate is published beside it (`own_xyz`, docs/protocol.md). A covered
+    # estimate is published beside it (`own`, docs/protocol.md). A covered
     # fiducial, and every fiducial while the fast model is the output, keeps its own
     # estimate. false = every fiducial's own estimate, as before. Default true.
     enabled: true
