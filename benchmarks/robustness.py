@@ -32,6 +32,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import robust_targets as targets  # benchmarks/, beside this script
 from motion_bands import (  # benchmarks/, beside this script
     BANDS_MM_S,
     Bands,
@@ -341,6 +342,98 @@ def drift_rows(seeds: range) -> list[tuple[str, str]]:
     return rows
 
 
+def target_rows(
+    seeds: range,
+    accs: dict[tuple[bool, float], Occlusions],
+    covered_still: dict[int, float],
+    covered_held: dict[int, float],
+    bounds: dict[int, float],
+    false_alarms: int,
+) -> list[tuple[str, str]]:
+    """Issue 15's targets, each with its figure, its baseline and a verdict."""
+    rows: list[tuple[str, str]] = []
+    ok = targets.verdict
+    for fid in (1, 2, 3, 4):
+        own, fitted = targets.missing_with_plain(config, run, fid, seeds)
+        rows.append(
+            (
+                f"target: missing {fid}, 2 s hand-held, paper array",
+                f"RMS {own:.3f} mm; plain rigid fit of the others' published {fitted:.3f} mm; "
+                f"ratio {own / fitted:.2f} (≤ 1.15: {ok(own <= 1.15 * fitted)})",
+            )
+        )
+    for fid in (1, 2, 3, 4):
+        limit = 1.2 * bounds[fid]
+        rows.append(
+            (
+                f"target: covered {fid}, hand-held, paper array",
+                f"RMS {covered_held[fid]:.3f} mm; 1.2 × bound {limit:.3f} "
+                f"({ok(covered_held[fid] <= limit)}); still {covered_still[fid]:.3f} "
+                f"(≤ 0.15: {ok(covered_still[fid] <= 0.15)})",
+            )
+        )
+    tetra = targets.tilted(TETRAHEDRON_MM)
+    for fid in (1, 2, 3, 4):
+        still = covered_rms(fid, False, seeds, tetra)
+        held = covered_rms(fid, True, seeds, tetra)
+        own, fitted = targets.missing_with_plain(config, run, fid, seeds, tetra)
+        rows.append(
+            (
+                f"target: tilted tetrahedron, fiducial {fid}",
+                f"missing 2 s hand-held {own:.3f} mm (plain fit {fitted:.3f}; ≤ 0.18: "
+                f"{ok(own <= 0.18)}); covered hand-held {held:.3f} (≤ 0.15: {ok(held <= 0.15)}),"
+                f" still {still:.3f} (≤ 0.15: {ok(still <= 0.15)})",
+            )
+        )
+    clear_worst = 0.0
+    early = wrong = 0
+    for (moving, shift), acc in sorted(accs.items()):
+        where = "hand-held" if moving else "still"
+        clear_worst = max(clear_worst, *acc.clear_delays, 0.0)
+        wrong += acc.wrong_names
+        if shift >= 0.5:
+            worst = max(acc.raise_delays, default=float("inf"))
+            hit = acc.missed == 0 and worst <= 25
+            rows.append(
+                (
+                    f"target: {shift} mm raised ≤ 25 fr, {where}",
+                    f"worst {worst:.0f} fr, missed {acc.missed} of {acc.runs} ({ok(hit)})",
+                )
+            )
+    for moving in (False, True):
+        where = "hand-held" if moving else "still"
+        share = 0.5 if moving else 0.8
+        for name, direction in targets.DIRECTIONS.items():
+            runs = targets.occlusion_runs(config, run, 0.3, moving, seeds, direction)
+            quick, n = runs.within(25)
+            slow, _ = runs.within(100)
+            clear_worst = max(clear_worst, *runs.clear_delays, 0.0)
+            early += runs.early_clears
+            wrong += runs.wrong_names
+            rows.append(
+                (
+                    f"target: 0.3 mm along {name}, {where}",
+                    f"≤ 25 fr {quick}/{n} (≥ {share:.0%}: {ok(quick >= share * n)}), "
+                    f"≤ 100 fr {slow}/{n} ({ok(slow == n)}), "
+                    f"clear worst {max(runs.clear_delays, default=float('nan')):.0f} fr",
+                )
+            )
+    rows.append(
+        (
+            "target: clearing ≤ 50 fr, every case above",
+            f"worst {clear_worst:.0f} fr ({ok(clear_worst <= 50)}); cleared while covered "
+            f"{early} (0.3 mm runs)",
+        )
+    )
+    rows.append(
+        (
+            "target: no false alarm, no wrong name",
+            f"false alarms {false_alarms}, wrong names {wrong} ({ok(false_alarms + wrong == 0)})",
+        )
+    )
+    return rows
+
+
 def fmt(values: list[float]) -> str:
     if not values:
         return "n/a"
@@ -426,9 +519,10 @@ def main() -> None:
     )
 
     # Occlusion of each fiducial, magnitudes, still and moving, random directions.
+    accs: dict[tuple[bool, float], Occlusions] = {}
     for moving in (False, True):
         for shift in (0.3, 0.5, 1.0):
-            acc = Occlusions()
+            acc = accs[moving, shift] = Occlusions()
             for fid in (1, 2, 3, 4):
                 for seed in seeds:
                     sc = occlusion.generate(seed, fiducial=fid, shift_mm=shift, moving=moving)
@@ -446,8 +540,11 @@ def main() -> None:
             )
 
     # Covered-fiducial reconstruction per fiducial (0.5 mm, both still and moving).
+    covered_held: dict[int, float] = {}
+    covered_still: dict[int, float] = {}
     for fid in (1, 2, 3, 4):
         still, held = covered_rms(fid, False, seeds), covered_rms(fid, True, seeds)
+        covered_held[fid], covered_still[fid] = held, still
         rows.append(
             (
                 f"covered fiducial {fid} RMS (0.5 mm)",
@@ -474,10 +571,11 @@ def main() -> None:
 
     # What the geometry allows: the best a covered fiducial could be if its step were
     # known, the lever-arm gain, and the same cases on a tetrahedron.
+    bounds = {fid: covered_bound_rms(fid, seeds) for fid in (1, 2, 3, 4)}
     rows.append(
         (
             "bound, covered hand-held, step known",
-            ", ".join(f"{fid} {covered_bound_rms(fid, seeds):.3f}" for fid in (1, 2, 3, 4)) + " mm",
+            ", ".join(f"{fid} {bounds[fid]:.3f}" for fid in (1, 2, 3, 4)) + " mm",
         )
     )
     rows.append(("lever-arm gain √tr K, paper array", lever_arm_gains(paper.PAPER_GEOMETRY_MM)))
@@ -493,6 +591,10 @@ def main() -> None:
                 f"missing 2 s hand-held {missing:.3f} mm",
             )
         )
+
+    rows.extend(
+        target_rows(seeds, accs, covered_still, covered_held, bounds, occ_alarms + geo_alarms)
+    )
 
     # Dropout, if the simulator engineer's scenario is there.
     try:

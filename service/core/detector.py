@@ -8,8 +8,11 @@ residuals; on a still array the step test against each filter's past prediction
 (along a coplanar array's normal). ``occlusion.OcclusionLatch`` adds hysteresis: at
 most one fiducial is latched. The latched fiducial's own residual, windowed, clears it:
 against its anchored position on a still array (``covered.StillAnchor``, passed in by
-the reconstructor), else against the others' pose; a shift the deletion test raised is
-cleared by the same test. See ``docs/robustness.md``.
+the reconstructor), else against the others' pose, when it is within noise of zero or
+much closer to zero than to what the cover showed so far (``clearing.CoverStep``); a
+shift the deletion test raised is cleared by the same test, and so is one the step test
+raised once the array moves, if the deletion test has seen that cover too. See
+``docs/robustness.md``.
 
 Statistics are χ²-like (dimensionless); positions mm.
 """
@@ -22,6 +25,8 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from .clearing import CoverStep
+from .covered import inv3, reconstruction_gain
 from .geometry import DeletionTest, RigidFit, RigidFitter
 from .occlusion import OcclusionLatch, StepTest, WindowMean
 from .settings import GeometrySettings
@@ -61,6 +66,14 @@ class OcclusionDetector:
         self.clear_window = WindowMean(n, settings.clear_window)
         self._raised_by_geometry = False
         self._sigma = np.sqrt(r_mm2)
+        self._r_mm2 = np.asarray(r_mm2, dtype=np.float64)
+        #: The latched fiducial's residual since the raise (``CoverStep``): what "still
+        #: covered" looks like to the clearing test.
+        self._cover = CoverStep(settings.clear_window)
+        # Each row's reconstruction gain from all the others (array frame, σ = 1).
+        self._gain_rows = [
+            reconstruction_gain(settings.geometry_mm, np.arange(n) != row, row) for row in range(n)
+        ]
         # What most frames answer, shared from frame to frame (read-only, so that no
         # consumer can change the next frame's): nothing occluded, no shift, no restart.
         self._none = read_only(np.zeros(n, dtype=bool))
@@ -108,6 +121,7 @@ class OcclusionDetector:
         if not self.latch.update_raise(candidate, level, by_geometry):
             return False
         self.clear_window.clear(self._all_rows)
+        self._cover.start()
         self._raised_by_geometry = by_geometry
         return True
 
@@ -142,8 +156,17 @@ class OcclusionDetector:
             # against the others' pose.
             use_geometry = self._raised_by_geometry and levels is not None
             own_level = levels[row] if use_geometry and levels is not None else None
+            seen_by_geometry = (
+                self._cover.geometric(levels[row], self.settings.latch)
+                if levels is not None
+                else None
+            )
+            if not use_geometry and anchored.get(row) is None:
+                # Raised by the step test, then the anchor ended (the array moves): if the
+                # deletion test has seen this cover too, it clears it as it would its own.
+                own_level = seen_by_geometry
             shift[row] = self._update_clear(
-                frame.z_mm, fit, row, seen[row], own_level, anchored.get(row)
+                frame, fit, row, seen[row], own_level, anchored.get(row)
             )
             if not np.isfinite(shift[row]) and frame.measured_mm is not None:
                 # Raised on a frame whose measurement the spike gate held back (a step
@@ -161,7 +184,7 @@ class OcclusionDetector:
 
     def _update_clear(
         self,
-        z_mm: FloatArray,
+        frame: FrameInputs,
         fit: RigidFit,
         row: int,
         seen: bool,
@@ -171,10 +194,18 @@ class OcclusionDetector:
         """Feed the latched fiducial's clearing test; returns its estimated shift, mm.
 
         The shift is the window mean of its residual against its anchored position
-        (``anchored_mm``, on a still array) or else against the others' pose. The
-        clearing statistic is that residual's, except that without an anchor a shift the
-        deletion test raised is cleared by ``geometry_level``.
+        (``anchored_mm``, on a still array) or else against the others' pose. A frame is
+        quiet (towards clearing) when that mean is within noise of zero, or when it is
+        much closer to zero than to the residual the cover showed so far
+        (``CoverStep``): a reference that is itself off by a fraction of the step (an
+        anchor's bias, the pose's lever-arm error) then does not hold the latch. The
+        noise of the mean is ``R/count`` plus, against the pose, the reconstruction's
+        own covariance ``σ²·K`` (the trusted filters' variance σ², the lever-arm gain
+        K): that error changes slowly, so it does not average out over the window.
+        Without an anchor a shift the deletion test raised is cleared by
+        ``geometry_level`` alone.
         """
+        z_mm = frame.z_mm
         leave_out = np.full((self.n, 3), np.nan)
         if anchored_mm is not None:
             geometry_level = None  # the anchor's residual does not magnify the others' errors
@@ -185,6 +216,11 @@ class OcclusionDetector:
             leave_out[row] = z_mm[row] - fit.place(g[row])
         window = self.clear_window
         window.push_rows(leave_out.tolist())
+        cover = self._cover
+        if cover.anchored is not (anchored_mm is not None):
+            # Another reference (the anchor ended): the residual so far means another thing.
+            cover.reset(anchored=anchored_mm is not None)
+        cover.push(leave_out[row])
         mean = np.array(window.mean_rows()[row])
         count = window.count_rows[row]
         if count == 0:
@@ -192,9 +228,48 @@ class OcclusionDetector:
         level = count * float(np.sum((mean / self._sigma) ** 2))
         if geometry_level is not None:
             level = geometry_level
+        elif count >= window.window // 2:
+            level = min(level, self._ratio_level(frame, fit, row, mean, count, anchored_mm))
         if count >= window.window // 2:
             self.latch.update_clear(row, level)
         return float(np.linalg.norm(mean))
+
+    def _ratio_level(
+        self,
+        frame: FrameInputs,
+        fit: RigidFit,
+        row: int,
+        mean: FloatArray,
+        count: float,
+        anchored_mm: FloatArray | None,
+    ) -> float:
+        """A clearing level from "cover off" against "still covered", χ²-like.
+
+        ``mean`` (3,) mm is the clearing window's residual over ``count`` frames. With
+        ``b`` the cover's residual before the window (``CoverStep``) and ``W`` the
+        inverse of the mean's covariance, ``Δ = (m − b)ᵀW(m − b) − mᵀWm`` is how much
+        better "zero" explains the window than ``b``. Returned as ``off_level / 2`` when
+        ``Δ`` exceeds ``on_level`` (the data prefer zero by χ² 30: quiet) and
+        ``mᵀWm`` is itself below ``on_level``; else infinity (not quiet).
+        """
+        step = self._cover.value()
+        if step is None:
+            return math.inf
+        cov = np.diag(self._r_mm2 / count)
+        if anchored_mm is None:
+            std = frame.result.std_mm
+            others = [i for i in range(self.n) if i != row]
+            var = float(np.nanmean(std[others] ** 2))
+            rotation = fit.rotation
+            cov = cov + var * (rotation @ self._gain_rows[row] @ rotation.T)
+        weight = inv3(cov)
+        off = mean - step
+        to_zero = float(mean @ weight @ mean)
+        to_step = float(off @ weight @ off)
+        latch = self.settings.latch
+        if to_step - to_zero > latch.on_level and to_zero < latch.on_level:
+            return 0.5 * latch.off_level
+        return math.inf
 
     def _jumps(self, dt_s: float) -> list[float]:
         """The step test's statistic per fiducial, 0 where it has none (or it is infinite)."""
