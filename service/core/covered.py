@@ -170,6 +170,13 @@ class StillAnchor:
         self._times[slot] = self._now_s
         self._k += 1
 
+    def recent(self, row: int) -> tuple[FloatArray, FloatArray]:
+        """``row``'s measurements over the history kept, oldest first, (T, 3) mm (NaN
+        where unseen or gated), and their times, (T,) s."""
+        h = min(self._k, self.history)
+        order = np.arange(self._k - h, self._k) % self.history
+        return self._frames[order, 0, row], self._times[order]
+
     def start(self, row: int, others: BoolArray, frames: int) -> bool:
         """Anchor ``row`` within the last ``frames`` frames of history; True if it could be.
 

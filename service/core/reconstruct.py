@@ -25,6 +25,7 @@ from .covered import StepEstimate, StillAnchor, fuse, reconstruction_gain
 from .detector import read_only
 from .geometry import RigidFit, RigidFitter, map_geometry
 from .occlusion import WindowMean
+from .onset import step_in_motion
 from .settings import GeometrySettings
 from .status import RECONSTRUCTED, REJECTED
 from .steps import StepResult
@@ -34,6 +35,18 @@ if TYPE_CHECKING:
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+
+#: The integrated autocorrelation time of the pose's reconstruction error on a hand-held
+#: array, frames: the trusted filters' errors, magnified by the lever arm, stay
+#: correlated for ~10 frames (ρ ≈ 0.35 at 5 frames, ≈ 0 at 10), so one frame's residual
+#: against the pose carries about 1/8 of the information its covariance claims.
+POSE_ERROR_FRAMES = 8.0
+
+#: Frames after the raise at which a covered fiducial without an anchor has its step
+#: estimated from its own track (``onset.step_in_motion``): the raise comes 10–25 frames
+#: after the onset, so its span then holds ~25–40 frames of the step and, in the
+#: anchor's 80-frame history, at least ``onset.MIN_BEFORE`` before it.
+SEED_DELAY_FRAMES = 15
 
 #: Frames a fiducial may go unmeasured (spike rejections, a missed frame) and still
 #: enter the pose fit with its predicted position.
@@ -92,8 +105,11 @@ class Reconstructor:
         self._steps: dict[int, StepEstimate] = {}
         # Consecutive frames each anchored row's residual has been neither its step nor 0.
         self._drifting: dict[int, int] = {}
+        # Frames since each covered row was latched.
+        self._since_latch: dict[int, int] = {}
         self._eye3 = np.eye(3)
         self._inv_r: list[float] = (1.0 / np.asarray(r_mm2, dtype=np.float64)).tolist()
+        self._r_mm2 = np.asarray(r_mm2, dtype=np.float64)
         self._r_info = np.diag(1.0 / np.asarray(r_mm2, dtype=np.float64))
         self._masks: dict[tuple[bool, ...], BoolArray] = {}
 
@@ -204,6 +220,7 @@ class Reconstructor:
         for row in [row for row in steps if row not in latched_rows]:
             del steps[row]
             self._drifting.pop(row, None)
+            self._since_latch.pop(row, None)
         if newly_latched:
             row = latched_rows[0]
             steps[row] = StepEstimate()
@@ -217,6 +234,16 @@ class Reconstructor:
             ):
                 seed = anchor.anchors[row]
                 steps[row].add(seed.step_mm, np.diag(1.0 / seed.step_var_mm2))
+            self._since_latch[row] = 0
+        for row in list(steps):
+            frames = self._since_latch.get(row, 0) + 1
+            self._since_latch[row] = frames
+            if frames == SEED_DELAY_FRAMES and row not in anchor.anchors:
+                # No anchor (moving): the step as the fiducial's own track shows it, a
+                # jump on a smooth curve, before the pose's residuals add to it.
+                jump = step_in_motion(*anchor.recent(row), self._r_mm2)
+                if jump is not None:
+                    steps[row].add(jump[0], np.diag(1.0 / jump[1]))
         for row in [row for row in anchor.anchors if trusted[row]]:
             anchor.stop(row)  # its restarted filter is trusted again
         if fit is None:
@@ -260,7 +287,7 @@ class Reconstructor:
             gain, info = self._gain(trusted, row)
             k_rec = var * (rotation @ gain @ rotation.T)
             k_own = var * self._eye3
-            step.add(own - rebuilt, rotation @ info @ rotation.T / var)
+            step.add(own - rebuilt, rotation @ info @ rotation.T / (var * POSE_ERROR_FRAMES))
             known = step.value()
             if known is not None:
                 b, b_cov = known
