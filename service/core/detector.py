@@ -161,7 +161,17 @@ class OcclusionDetector:
                 if levels is not None
                 else None
             )
-            if not use_geometry and anchored.get(row) is None:
+            if use_geometry and seen_by_geometry is not None:
+                # A dip of a weakly seen cover's level (the array turning its step out of
+                # the fit's view) is not the cover coming off: quiet only far below its
+                # median as well.
+                own_level = seen_by_geometry
+            elif self._raised_by_geometry and anchored.get(row) is None:
+                # Its own test has no statistic this frame (too few frames with every
+                # fiducial seen): not a quiet frame; the pose's residual, with its lever
+                # arm, must not clear what geometry raised.
+                own_level = math.inf
+            elif not use_geometry and anchored.get(row) is None:
                 # Raised by the step test, then the anchor ended (the array moves): if the
                 # deletion test has seen this cover too, it clears it as it would its own.
                 own_level = seen_by_geometry
