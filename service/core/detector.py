@@ -166,7 +166,7 @@ class OcclusionDetector:
                 # the fit's view) is not the cover coming off: quiet only far below its
                 # median as well.
                 own_level = seen_by_geometry
-            elif self._raised_by_geometry and anchored.get(row) is None:
+            elif self._raised_by_geometry and levels is None and anchored.get(row) is None:
                 # Its own test has no statistic this frame (too few frames with every
                 # fiducial seen): not a quiet frame; the pose's residual, with its lever
                 # arm, must not clear what geometry raised.

@@ -76,3 +76,24 @@ def test_covers_that_cleared_late_clear_within_50_frames(
     seed: int, fid: int, shift_mm: float, moving: bool, before: int
 ) -> None:
     assert _clear_delay(seed, fid, shift_mm, moving) <= 50 < before
+
+
+@pytest.mark.parametrize(("seed", "fid", "shift_mm"), [(4, 1, 0.5), (3, 1, 0.3)])
+def test_a_weakly_seen_cover_raised_by_geometry_is_not_held(
+    seed: int, fid: int, shift_mm: float
+) -> None:
+    # Its lagged median level is below 2/3·on_level: its own level clears it, as before
+    # (a version of the rule held these latched to the stream's end).
+    sc = occlusion.generate(seed, fiducial=fid, shift_mm=shift_mm, moving=True)
+    fiducials = {i + 1: tuple(map(float, row)) for i, row in enumerate(sc.geometry_mm)}
+    cfg = ServiceConfig(
+        filter=FilterConfig(),
+        arrays=(ArrayConfig(name="array", fiducials=fiducials),),  # type: ignore[arg-type]
+    )
+    tracker = build_tracker(cfg, "array", [1, 2, 3, 4])
+    occ = np.array(
+        [tracker.step(z, 0.005 if k else 1.0).occluded for k, z in enumerate(sc.raw_mm)]
+    )[:, fid - 1]
+    _, first, end = sc.events[0]
+    assert occ[first:end].any()
+    assert not occ[end + 50 :].any()
