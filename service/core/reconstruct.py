@@ -36,12 +36,6 @@ if TYPE_CHECKING:
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
-#: The integrated autocorrelation time of the pose's reconstruction error on a hand-held
-#: array, frames: the trusted filters' errors, magnified by the lever arm, stay
-#: correlated for ~10 frames (ρ ≈ 0.35 at 5 frames, ≈ 0 at 10), so one frame's residual
-#: against the pose carries about 1/8 of the information its covariance claims.
-POSE_ERROR_FRAMES = 8.0
-
 #: Frames after the raise at which a covered fiducial without an anchor has its step
 #: estimated from its own track (``onset.step_in_motion``): the raise comes 10–25 frames
 #: after the onset, so its span then holds ~25–40 frames of the step and, in the
@@ -287,7 +281,7 @@ class Reconstructor:
             gain, info = self._gain(trusted, row)
             k_rec = var * (rotation @ gain @ rotation.T)
             k_own = var * self._eye3
-            step.add(own - rebuilt, rotation @ info @ rotation.T / (var * POSE_ERROR_FRAMES))
+            step.add(own - rebuilt, rotation @ info @ rotation.T / var)
             known = step.value()
             if known is not None:
                 b, b_cov = known
