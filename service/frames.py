@@ -17,6 +17,7 @@ import msgspec
 
 from .alert_out import AlertSender
 from .config import ServiceConfig
+from .core import FilterCache
 from .ingest import Inbox, Ingest, Taken
 from .pipeline import ArrayPipeline
 from .ratelimit import RateLimitedLog
@@ -69,6 +70,9 @@ class FramePath:
         )
         self._bus: Bus | None = None
         self._alerts_out: AlertSender | None = None
+        #: What every stream's filters share: one budget of kept start-path steps for
+        #: the instance (one per stream let 8 streams keep 8 × 16,000 steps, ~4 KB each).
+        self.cache = FilterCache()
         #: Until then (the worker's clock), frames may be a paused socket's backlog.
         self.suspect_until_ns = 0
 
@@ -176,7 +180,7 @@ class FramePath:
     def pipeline(self, tracker: str, array: str) -> ArrayPipeline:
         """A new pipeline for ``tracker/array``, with the geometry the tool book gives."""
         geometry, _source = self.intake.book.geometry(tracker, array)
-        return new_pipeline(self.config, tracker, array, geometry, self.instance)
+        return new_pipeline(self.config, tracker, array, geometry, self.instance, self.cache)
 
     def take_tools(self) -> None:
         """Take the tool definitions heard; a stream whose geometry changes restarts."""

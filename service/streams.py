@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from .assembly import build_tracker
 from .config import ArrayConfig, ServiceConfig
+from .core import FilterCache
 from .pipeline import ArrayPipeline
 from .transport import Bus, Publisher
 
@@ -16,16 +17,18 @@ def new_pipeline(
     array: str,
     geometry: ArrayConfig | None,
     instance: str,
+    cache: FilterCache | None = None,
 ) -> ArrayPipeline:
     """A new pipeline for ``tracker/array`` with ``geometry`` (from the YAML or the
-    tracker's tool definition), or none."""
+    tracker's tool definition), or none; its trackers share ``cache`` (one per service
+    instance: the start paths' memory budget is the instance's, not each stream's)."""
     # The configuration as this stream sees it: its own geometry, or none.
     seen = config.model_copy(update={"arrays": () if geometry is None else (geometry,)})
     return ArrayPipeline(
         tracker,
         array,
         seen,
-        lambda ids: build_tracker(seen, array, ids),
+        lambda ids: build_tracker(seen, array, ids, cache),
         fixed_ids=list(geometry.fiducials) if geometry is not None else None,
         instance=instance,
     )

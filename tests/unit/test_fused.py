@@ -151,3 +151,21 @@ def test_a_restarted_bank_replays_its_own_path_under_jitter() -> None:
     for k in range(200, 350):
         bank.step(z[k], float(dts[k]))
     assert bank.groups.sources[0].path is path and len(path) == built
+
+
+def test_odd_intervals_evict_the_least_recently_used_path_not_the_one_in_use() -> None:
+    noise = PaperNoise(4.1e-6)
+    cache = FilterCache()
+    r, p0 = np.array(R_MM2), np.ones(3)
+
+    def path_at(dt_s: float) -> object:
+        return cache.paths.path(noise, r, p0, dt_s, Blocks.over(dt_s, noise))
+
+    main = path_at(DT_S)
+    odd = [path_at(DT_S * k) for k in range(2, 9)]  # 7 more: the table is full (8)
+    assert path_at(DT_S) is main  # used again: now the most recent
+    for k in range(9, 13):  # shed frames and gaps bring 4 more intervals
+        path_at(DT_S * k)
+    assert path_at(DT_S) is main  # kept through them
+    assert all(path.closed for path in odd[:4])  # the least recently used went
+    assert not any(path.closed for path in odd[4:])

@@ -7,7 +7,9 @@ import pytest
 
 from kf_service.assembly import build_tracker
 from kf_service.config import AlertConfig, ServiceConfig
+from kf_service.core import FilterCache
 from kf_service.pipeline import ArrayPipeline, FrameOutcome
+from kf_service.streams import new_pipeline
 from kf_service.wire import RawFiducial, RawFrame
 
 PERIOD_NS = 5_000_000
@@ -332,3 +334,21 @@ def test_a_restart_whose_first_frames_were_shed_is_still_a_restart() -> None:
     # Without shedding, a lower seq than the last is out of order, as ever.
     late = pipeline.on_frame(frame(1, t_ns=T0_NS + 21 * PERIOD_NS), 21 * PERIOD_NS, shed=0)
     assert late.rejected is not None and late.rejected.reason == "out_of_order"
+
+
+def test_the_streams_of_one_instance_share_one_start_path_budget() -> None:
+    """One ``FilterCache`` per service instance: a second stream replays the first's
+    start path instead of keeping its own copy of every step (~4 KB each)."""
+    config = ServiceConfig()
+    cache = FilterCache()
+    frames = [frame(k) for k in range(200)]
+    first = new_pipeline(config, "t", "a", None, "i", cache)
+    feed(first, frames)
+    kept = cache.paths.kept
+    assert kept > 0
+    second = new_pipeline(config, "t", "b", None, "i", cache)
+    feed(second, frames)
+    assert cache.paths.kept == kept
+    alone = FilterCache()
+    feed(new_pipeline(config, "t", "c", None, "i", alone), frames)
+    assert alone.paths.kept == kept  # the same steps, kept once
