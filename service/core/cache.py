@@ -136,17 +136,16 @@ class StartPaths:
             if len(self._paths) >= MAX_PATHS:
                 self.forget()  # banks that hold a path keep it; new ones start afresh
             paths = self._paths.setdefault(key, {})
-        found = dt_s if dt_s in paths else None
-        if found is None and near_rtol > 0.0:
-            found = next((dt for dt in list(paths) if abs(dt - dt_s) <= near_rtol * dt_s), None)
-        path = paths.pop(found, None) if found is not None else None
+        found = dt_s
+        if found not in paths and near_rtol > 0.0:
+            found = next((dt for dt in list(paths) if abs(dt - dt_s) <= near_rtol * dt_s), dt_s)
+        path = paths.pop(found, None)
         if path is None:
             # Least recently used first: shed frames and gaps bring odd intervals (0.01,
             # 0.015, 0.1 s …) that must not push out the tracker's own one.
             while len(paths) >= MAX_PATHS:
                 self._close([paths.pop(next(iter(paths)))])
             path = StartPath(r_mm2, blocks, dt_s, self)
-            found = dt_s
         paths[found] = path  # the most recently used, last
         return path
 
