@@ -115,12 +115,14 @@ class StreamTable:
             if self._scheduled.get(key) != order:
                 continue  # forgotten or rescheduled since
             del self._scheduled[key]
-            if self._streams[key].pipeline.active:
+            repeating = self._streams.get(key)
+            if repeating is not None and repeating.pipeline.active:
                 # The next one a period on, from when this one was due (no drift).
                 late = (now_ns - when_ns) // self._repeat_ns
                 self._schedule(key, when_ns + (late + 1) * self._repeat_ns)
                 due[key] = True
-        return [(self._streams[key], repeat) for key, repeat in due.items()]
+        # (A key forgotten meanwhile is skipped: the tick must never raise.)
+        return [(self._streams[key], r) for key, r in due.items() if key in self._streams]
 
     def ticked(self, stream: Stream) -> None:
         """The timer looked at ``stream``: it leaves the shedding set once its

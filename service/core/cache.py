@@ -14,10 +14,10 @@ trackers owns one (one per service instance, ``assembly.build_tracker``), and a
 tracker built without one makes its own. Two instances in one process, or two tests in
 one run, never see each other's paths.
 
-Safe to share between threads without a lock (the core takes none): paths and steps
-are only ever added with ``dict.setdefault`` (atomic), so two banks racing to build
-step ``j`` both get the one stored first, and the two are equal; a dictionary is only
-ever looked over through a copy (``list`` of it is made in one step).
+One thread at a time: the service steps every stream on its one worker thread, and the
+core takes no lock. (A path's steps are added with ``dict.setdefault``, so two banks
+building step ``j`` get the one stored first; but ``StartPaths.path`` reorders and
+evicts paths, which two threads must not do at once.)
 """
 
 from __future__ import annotations

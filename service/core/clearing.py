@@ -37,6 +37,9 @@ class CoverStep:
 
     #: Frames in the mean before it is used.
     MIN_FRAMES = 10
+    #: Levels kept of one cover at most (10 s at 200 fps): the median over a cover that
+    #: lasts for minutes must not cost a sort of all its frames on every frame.
+    MAX_FRAMES = 2000
 
     def __init__(self, lag: int) -> None:
         self._lag = lag
@@ -45,6 +48,7 @@ class CoverStep:
         self._sum = [0.0, 0.0, 0.0]
         self._n = 0
         self._levels: list[float] = []
+        self._full_median: float | None = None
         self._lagged: deque[float] = deque()
 
     def geometric(self, level: float, latch: LatchSettings) -> float | None:
@@ -58,10 +62,16 @@ class CoverStep:
         """
         self._lagged.append(level)
         if len(self._lagged) > self._lag:
-            self._levels.append(self._lagged.popleft())
+            old = self._lagged.popleft()
+            if len(self._levels) < self.MAX_FRAMES:  # a cover's first 10 s say what it is
+                self._levels.append(old)
         if len(self._levels) < self.MIN_FRAMES:
             return None
-        median = float(np.median(self._levels))
+        median = self._full_median
+        if median is None:
+            median = float(np.median(self._levels))
+            if len(self._levels) == self.MAX_FRAMES:  # it changes no more
+                self._full_median = median
         if median < 2.0 * latch.on_level / 3.0:
             return None
         return level if level < 0.25 * median else max(level, latch.off_level)
@@ -77,6 +87,7 @@ class CoverStep:
         """A new cover: forget everything."""
         self.reset(anchored=None)
         self._levels = []
+        self._full_median = None
         self._lagged = deque()
 
     def push(self, residual_mm: FloatArray) -> None:

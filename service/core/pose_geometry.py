@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .geometry import RigidFitter
+from .geometry import RigidFitter, is_collinear
 from .noise import ProcessNoise
 from .small_rotations import Mat3, Vec3, angle_between, mat_mul, mat_t_vec, solve_sym3
 
@@ -108,6 +108,19 @@ class PoseGeometry:
         self.arm2: list[list[Vec3]] = [[[0.0] * 3 for _ in range(3)] for _ in range(self.n)]
         self._rows: list[bool] = []
         self._reference: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+        self._measuring: dict[tuple[bool, ...], bool] = {}
+
+    def measures(self, rows: list[bool]) -> bool:
+        """Whether ``rows`` (N bools) determine a pose: three or more, not on one line
+        (three collinear fiducials leave the turn about their line unmeasured, and
+        ``information`` singular). Remembered per set of rows, up to 256 sets."""
+        key = tuple(rows)
+        known = self._measuring.get(key)
+        if known is None:
+            known = sum(rows) >= 3 and not is_collinear(self.g[np.array(rows)])
+            if len(self._measuring) < 256:
+                self._measuring[key] = known
+        return known
 
     def scale(self, model: RigidNoise) -> list[float]:
         """``s_d`` of ``model``: each degree of freedom's share of ``Q₁`` and ``P0``."""

@@ -245,12 +245,12 @@ class RigidFusion:
         four, a thin triangle say, places the fourth as far off as the geometry
         magnifies their errors, ~0.5 mm on the paper's array, until its measurements
         have corrected it: ``fusion_step`` publishes it after ``WARM_UP_FRAMES``.)"""
-        if int(rows.sum()) < 3:
+        if not self.geometry.measures(rows.tolist()):
             return False
         for j, model in enumerate(self._models):
             state = sources(j) if sources is not None else None
             from_filters = rows & state.live if state is not None else rows[:0]
-            if state is not None and int(from_filters.sum()) >= 3:
+            if state is not None and self.geometry.measures(from_filters.tolist()):
                 started = model.start_from(state.x, state.p_axes, from_filters)
             else:
                 started = model.start(z_mm, rows)
@@ -274,7 +274,7 @@ class RigidFusion:
             if on:
                 model.predict(dt_s)
         used: list[bool] = rows.tolist()
-        if sum(used) < 3:
+        if not self.geometry.measures(used):  # fewer than three, or on one line
             coasting = [
                 model.coast() if on else _NO_STEP for model, on in zip(models, awake, strict=True)
             ]

@@ -46,6 +46,19 @@ def test_geometric_clearing_only_for_a_cover_the_deletion_test_saw() -> None:
     assert seen.geometric(2.0, latch) is None
 
 
+def test_a_cover_that_lasts_keeps_its_first_levels_only() -> None:
+    """Minutes under a drop of blood: the median is of the cover's first MAX_FRAMES
+    levels, not a sort of every frame since on every frame."""
+    latch = LatchSettings()
+    cover = CoverStep(lag=2)
+    for _ in range(CoverStep.MAX_FRAMES + 2):
+        cover.geometric(25.0, latch)
+    for _ in range(3 * CoverStep.MAX_FRAMES):
+        cover.geometric(1.0, latch)  # later levels change nothing
+    assert cover.geometric(5.0, latch) == 5.0  # quiet: below a quarter of 25
+    assert len(cover._levels) == CoverStep.MAX_FRAMES
+
+
 def _clear_delay(seed: int, fid: int, shift_mm: float, moving: bool) -> float:
     sc = occlusion.generate(seed, fiducial=fid, shift_mm=shift_mm, moving=moving)
     fiducials = {i + 1: tuple(map(float, row)) for i, row in enumerate(sc.geometry_mm)}

@@ -140,6 +140,22 @@ def test_the_pose_coasts_on_two_fiducials_and_is_dropped_after_lost_frames() -> 
     assert again is not None and np.abs(again.position_mm - sc.truth_mm[300]).max() < 1.0
 
 
+def test_three_collinear_fiducials_left_seen_coast_the_pose_rather_than_raise() -> None:
+    """A valid array may have three fiducials on a line: with the fourth unseen they
+    leave the turn about that line unmeasured (the information singular)."""
+    geometry = np.array([[0.0, 0.0, 0.0], [50.0, 0.0, 0.0], [100.0, 0.0, 0.0], [30.0, 60.0, 0.0]])
+    tracker = build_tracker(config(geometry, True), "a", IDS)
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        raw = geometry + np.array([0.0, 0.0, 1200.0]) + rng.normal(0.0, 0.15, (300, 4, 3))
+        raw[150:250, 3] = np.nan  # the fiducial off the line unseen for 0.5 s
+        results = run(tracker, raw, 0.005)  # before the fix: ValueError on most frames
+        position = np.array([r.position_mm[:3] for r in results])
+        assert np.isfinite(position).all()
+        truth = geometry[:3] + np.array([0.0, 0.0, 1200.0])
+        assert np.abs(position[150:250] - truth).max() < 1.0
+
+
 def test_paper_model_and_arrays_without_geometry_have_no_fusion() -> None:
     sc = paper.generate(0)
     paper_cfg = config(sc.geometry_mm, True).model_copy(

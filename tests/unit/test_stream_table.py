@@ -79,3 +79,14 @@ def test_active_alerts_are_repeated_once_a_period_each() -> None:
     assert repeats == [1000 * MS, 2000 * MS, 3000 * MS]
     assert table.remove(s.key, s) and not table.remove(s.key, s)
     assert table.due(4000 * MS) == []
+
+
+def test_a_stream_shed_after_it_was_forgotten_is_not_visited() -> None:
+    """A frame taken before the table was cleared (the instance stood down) may still
+    shed: the tick must not trip over the stream it names (it ended kf-service)."""
+    table = StreamTable(stale_after_ns=10**9, repeat_ns=10**9)
+    gone = stream("gone", 0)
+    table.add(gone.key, gone)
+    table.clear()
+    table.shedding(gone.key, gone)
+    assert table.due(5 * 10**9) == []
