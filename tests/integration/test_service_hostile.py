@@ -204,7 +204,9 @@ def test_stream_churn_undeclares_the_publishers_of_dropped_streams(
     time.sleep(0.6)
     arrays = service.sample("kf_arrays")
     assert 0 < arrays <= live
-    assert service.sample("kf_open_publishers") == arrays
+    # None left behind. (A stream declares its publisher at its first put: one whose
+    # every frame was shed by age on a loaded host has none yet, so "at most".)
+    assert 0 < service.sample("kf_open_publishers") <= arrays
     series = [line for line in service.metrics().splitlines()
               if line.startswith("kf_stream_frames_received_total{")]  # fmt: skip
     assert len(series) <= live

@@ -191,5 +191,6 @@ def test_a_slow_subscriber_slows_neither_the_service_nor_a_healthy_ui(
     assert stale_at - last_sent < 1.0
     # Fiducial 2 of q0 went missing at frame 200: the healthy UI has the edge.
     missing = [a for _, a in heard.edges("missing") if a.active]
-    assert [(a.fiducial, a.seq) for a in missing] == [(2, 201)]
+    # (At 201, its second absence, unless a frame was shed on a loaded host: then later.)
+    assert [a.fiducial for a in missing] == [2] and 201 <= missing[0].seq <= 210
     assert service.proc.poll() is None
