@@ -54,6 +54,7 @@ import urllib.request
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from latency import free_port, zenoh_yaml
 
@@ -266,27 +267,42 @@ def client_bus(endpoint: str) -> Bus:
 # -- a tracker and a UI ---------------------------------------------------------------
 
 
+class HeardFrame(NamedTuple):
+    """One filtered frame as a UI received it."""
+
+    t_s: float  # when (monotonic s)
+    key: str
+    seq: int
+    instance: str
+    restarted: bool
+
+
 class Heard:
-    """Filtered frames a UI received: (monotonic s, key, seq)."""
+    """Filtered frames a UI received, in order."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self.frames: list[tuple[float, str, int]] = []
+        self.frames: list[HeardFrame] = []
 
     def __call__(self, key: str, payload: bytes) -> None:
         now = time.monotonic()
-        seq = FILTERED_DECODER.decode(payload).seq
+        frame = FILTERED_DECODER.decode(payload)
         with self.lock:
-            self.frames.append((now, key, seq))
+            self.frames.append(HeardFrame(now, key, frame.seq, frame.instance, frame.restarted))
 
     def count(self, key: str) -> int:
         with self.lock:
-            return sum(k == key for _, k, _ in self.frames)
+            return sum(f.key == key for f in self.frames)
 
     def first_after(self, key: str, t_s: float) -> float | None:
         """When the first frame of ``key`` after ``t_s`` arrived, or None."""
         with self.lock:
-            return next((when for when, k, _ in self.frames if k == key and when >= t_s), None)
+            return next((f.t_s for f in self.frames if f.key == key and f.t_s >= t_s), None)
+
+    def of(self, instance: str) -> list[HeardFrame]:
+        """The frames ``instance`` published."""
+        with self.lock:
+            return [f for f in self.frames if f.instance == instance]
 
 
 class Tracker(threading.Thread):

@@ -27,7 +27,6 @@ import argparse
 import signal
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -35,6 +34,7 @@ from faults import (
     HEADER,
     PATIENCE_S,
     Child,
+    Heard,
     Measured,
     Tracker,
     client_bus,
@@ -46,26 +46,6 @@ from faults import (
     wait_until,
 )
 from latency import free_port, zenoh_yaml
-
-from kf_service.wire import FILTERED_DECODER
-
-
-class Heard:
-    """Filtered frames a UI received: (monotonic s, instance, seq, restarted)."""
-
-    def __init__(self) -> None:
-        self.lock = threading.Lock()
-        self.frames: list[tuple[float, str, int, bool]] = []
-
-    def __call__(self, key: str, payload: bytes) -> None:
-        now = time.monotonic()
-        frame = FILTERED_DECODER.decode(payload)
-        with self.lock:
-            self.frames.append((now, frame.instance, frame.seq, frame.restarted))
-
-    def of(self, instance: str) -> list[tuple[float, str, int, bool]]:
-        with self.lock:
-            return [f for f in self.frames if f[1] == instance]
 
 
 def takeover(folder: Path, config: Path, signum: int, repeats: int) -> tuple[Measured, list[str]]:
@@ -110,17 +90,17 @@ def takeover(folder: Path, config: Path, signum: int, repeats: int) -> tuple[Mea
             tracker.finish()
             from_a, from_b = heard.of(a), heard.of(b)
             first_b = min(from_b)
-            measured.values_s.append(first_b[0] - sent)
-            seqs_a, seqs_b = {f[2] for f in from_a}, {f[2] for f in from_b}
-            gap = first_b[2] - max(seqs_a) - 1
+            measured.values_s.append(first_b.t_s - sent)
+            seqs_a, seqs_b = {f.seq for f in from_a}, {f.seq for f in from_b}
+            gap = first_b.seq - max(seqs_a) - 1
             both = len(seqs_a & seqs_b)
-            after = 0 if resumed is None else sum(t > resumed for t, *_ in from_a)
+            after = 0 if resumed is None else sum(f.t_s > resumed for f in from_a)
             print(f"  {name} {r + 1}/{repeats}: standby after {measured.values_s[-1] * 1e3:.0f}"
                   f" ms, gap {gap} frames, both {both}, resumed active published {after},"
-                  f" restarted {first_b[3]}; {load_text()}", flush=True)  # fmt: skip
-            if both or after or not first_b[3]:
+                  f" restarted {first_b.restarted}; {load_text()}", flush=True)  # fmt: skip
+            if both or after or not first_b.restarted:
                 notes.append(f"{name} run {r + 1}: {both} seq from both, {after} frames from"
-                             f" the resumed active, restarted {first_b[3]}")  # fmt: skip
+                             f" the resumed active, restarted {first_b.restarted}")  # fmt: skip
             notes.append(f"{name} run {r + 1}: gap {gap} frames ({gap * 5} ms at 200 fps)")
     return measured, notes
 

@@ -22,7 +22,6 @@ received. For the service it also prints frames shed (``kf_frames_shed_total``) 
 from __future__ import annotations
 
 import argparse
-import re
 import statistics
 import subprocess
 import sys
@@ -33,6 +32,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from faults import scrape, total
 from latency import HERE, Run, Target, drive, free_port, zenoh_yaml
 
 
@@ -72,15 +72,11 @@ def metric(url: str, name: str) -> float:
 
 def measured_shed(url: str, n_arrays: int) -> float:
     """Frames shed of the measured arrays (bench/a0 …), not of a flood beside them."""
-    wanted = {("bench", f"a{k}") for k in range(n_arrays)}
-    text = urllib.request.urlopen(url, timeout=5).read().decode()
-    total = 0.0
-    for line in text.splitlines():
-        if line.startswith("kf_stream_frames_shed_total{"):
-            labels = dict(re.findall(r'(\w+)="([^"]*)"', line))
-            if (labels.get("tracker"), labels.get("array")) in wanted:
-                total += float(line.split()[-1])
-    return total
+    series = scrape(url)
+    return sum(
+        total(series, "kf_stream_frames_shed_total", tracker="bench", array=f"a{k}")
+        for k in range(n_arrays)
+    )
 
 
 def main() -> int:
